@@ -1,0 +1,184 @@
+"""Every field of an Endo-FASt3r run, with its meaning. Other configs start from this one.
+
+Override any field on the command line: ``--config.optim.learning_rate=3e-5``.
+"""
+
+import ml_collections
+
+DEPTH_RANKS = (14, 14, 12, 12, 10, 10, 8, 8, 8, 8, 8, 8)
+POSE_ENCODER_RANKS = (20, 20, 20, 18, 18, 18, 18, 18, 16, 16, 16, 16,
+                      14, 14, 12, 12, 10, 10, 8, 8, 8, 8, 8, 8)
+POSE_DECODER_RANKS = (14, 14, 12, 12, 10, 10, 8, 8, 8, 8, 8, 8)
+
+
+def adapter_config(kind: str, ranks: tuple[int, ...]) -> ml_collections.ConfigDict:
+  """One adapter family on a stack of blocks; ``ranks`` has one entry per block."""
+  return ml_collections.ConfigDict({
+      # none | lora | vector_lora | dora | mora | domora (the paper's DoMoRA, Eq. 5).
+      'kind': kind,
+      'ranks': ranks,
+      # MoRA square size r_hat: 'same' uses the rank list (the reference); 'budget' uses
+      # the MoRA paper's int(sqrt((in + out) * r) + 0.5), rounded down to even.
+      'mora_rank_rule': 'same',
+      # MoRA compress/decompress: 6 = RoPE rotation (the reference), 1 = sharing.
+      'mora_type': 6,
+      'mora_dropout': 0.01,
+      # False: the reference's DoRA, gradient through the column norm.
+      # True: the DoRA paper's detached norm.
+      'dora_detach_norm': False,
+      # LoRA scaling alpha / r; None means no scaling (the reference uses scale 1).
+      'lora_alpha': None,
+  })
+
+
+def get_config() -> ml_collections.ConfigDict:
+  c = ml_collections.ConfigDict()
+  c.seed = 1234
+  c.workdir = ''
+
+  # ---------------------------------------------------------------- data
+  c.data = ml_collections.ConfigDict()
+  c.data.dataset = 'scared'  # scared | hamlyn | stereomis | synthetic
+  c.data.root = ''  # dataset root on disk (the SCARED layout for scared and synthetic)
+  c.data.split_dir = ''  # '' = the splits shipped in endofast3r_jax/data/splits/<split>
+  c.data.split = 'endovis'
+  c.data.train_split = 'train_files.txt'
+  c.data.val_split = 'val_files.txt'
+  c.data.test_split = 'test_files.txt'
+  c.data.gt_depths = ''  # gt_depths.npz from `python -m endofast3r_jax.data.scared export-gt`
+  c.data.height = 256
+  c.data.width = 320
+  c.data.frame_ids = (0, -1, 1)
+  c.data.image_ext = '.png'
+  c.data.num_workers = 4  # host threads that decode and augment
+  c.data.prefetch = 2  # batches queued ahead of the accelerator
+  c.data.augment = ml_collections.ConfigDict({
+      'flip_prob': 0.5,
+      'jitter_prob': 0.5,
+      'brightness': (0.8, 1.2),
+      'contrast': (0.8, 1.2),
+      'saturation': (0.8, 1.2),
+      'hue': (-0.1, 0.1),
+  })
+  # Used when dataset == 'synthetic' and the root holds no data yet.
+  c.data.synthetic = ml_collections.ConfigDict({
+      'sequences': 3, 'frames': 200, 'seed': 0,
+  })
+
+  # ---------------------------------------------------------------- model
+  c.model = ml_collections.ConfigDict()
+  c.model.depth = ml_collections.ConfigDict({
+      'variant': 'vits',  # vits | vitb | vitl (DINOv2 backbone of Depth Anything V2)
+      'head': 'endofast3r',  # endofast3r (multi-scale sigmoid) | relative (zero-shot DA V2)
+      # hf: transformers' DINOv2 interpolation (explicit size, what Endo-FASt3r runs);
+      # original: the Depth-Anything-V2 repository's scale_factor=(n+0.1)/37 rule.
+      'pos_embed_interpolation': 'hf',
+      'checkpoint': '',  # HF safetensors or depth_anything_v2_vits.pth; '' = random init
+      'min_depth': 0.1,
+      'max_depth': 150.0,
+      # Test-only overrides of the variant's sizes (None = the variant's real size).
+      'width': None, 'depth': None, 'num_heads': None, 'features': None,
+      'out_channels': None, 'out_indices': None,
+      'adapter': adapter_config('domora', DEPTH_RANKS),
+  })
+  c.model.pose = ml_collections.ConfigDict({
+      'head': 'reloc3rx',  # reloc3rx (axis-angle, the paper) | reloc3r (9-D + SVD)
+      'checkpoint': '',  # Reloc3r-512.pth or model.safetensors; '' = random init
+      'image_height': 400,  # Reloc3r input after resize to 512 wide and centre crop
+      'image_width': 512,
+      'enc_width': 1024, 'enc_depth': 24, 'enc_heads': 16,
+      'dec_width': 768, 'dec_depth': 12, 'dec_heads': 12,
+      'mlp_ratio': 4,
+      'head_width': 1024,
+      'adapter_encoder': adapter_config('domora', POSE_ENCODER_RANKS),
+      'adapter_decoder': adapter_config('domora', POSE_DECODER_RANKS),
+  })
+  c.model.flow = ml_collections.ConfigDict({
+      # AF-SfMLearner Model_trained_end_to_end/*.pth; '' = random init (ImageNet-free).
+      'position_encoder_checkpoint': '',
+      'position_checkpoint': '',
+      'transform_encoder_checkpoint': '',
+      'transform_checkpoint': '',
+      'resnet_layers': 18,
+      'decoder_channels': (16, 32, 64, 128, 256),
+  })
+
+  # ---------------------------------------------------------------- trainable partition
+  # Regexes over '/'-joined parameter paths of {'depth','pose','optical_flow','appearance_flow'}.
+  # A leaf is trainable when any pattern matches it fully; every other leaf is frozen
+  # (zero update, no optimizer state).
+  c.trainable = ml_collections.ConfigDict({
+      'depth': (r'depth/.*/adapter/.*', r'depth/neck/.*', r'depth/head/.*'),
+      'pose': (r'pose/.*/adapter/.*', r'pose/patch_embed/.*', r'pose/dec_norm/.*',
+               r'pose/head/.*'),
+      'appearance_flow': (r'appearance_flow/.*',),
+      'optical_flow': (r'optical_flow/.*',),
+  })
+
+  # ---------------------------------------------------------------- loss (protocols.md §1.4)
+  c.loss = ml_collections.ConfigDict({
+      'ssim_weight': 0.9,  # reprojection = 0.9 (1 - MS-SSIM) + 0.1 L1
+      'transform_constraint_weight': 0.01,
+      'transform_smoothness_weight': 0.01,
+      'disparity_smoothness_weight': 1e-4,
+      'flow_smoothness_weight': 1e-3,
+      'occlusion_threshold': 0.95,
+      'num_scales': 4,
+  })
+
+  # ---------------------------------------------------------------- optimisation
+  c.optim = ml_collections.ConfigDict({
+      'batch_size': 4,  # global batch, whatever the device count
+      'epochs': 10,
+      'learning_rate': 1e-4,
+      'lr_step_epochs': 10,  # StepLR step size
+      'lr_gamma': 0.1,
+      'grad_clip_norm': 1.0,
+      'max_consecutive_skips': 20,  # stop after this many non-finite updates in a row
+      'steps_per_epoch': None,  # None = len(train split) // batch_size
+  })
+
+  # ---------------------------------------------------------------- precision and memory
+  c.precision = ml_collections.ConfigDict({
+      'backbone_dtype': 'float32',  # float32 | bfloat16 (frozen backbones' compute)
+      'remat': False,  # rematerialise the frozen transformer blocks
+  })
+
+  # ---------------------------------------------------------------- checkpoints
+  c.checkpoint = ml_collections.ConfigDict({
+      'every_steps': 500,
+      'keep': 3,
+      'best_metric': 'abs_rel',  # validation metric that picks the best checkpoint
+      'async_save': True,
+  })
+
+  # ---------------------------------------------------------------- logging
+  c.logging = ml_collections.ConfigDict({
+      'every_steps': 20,
+      'images_every_steps': 500,  # depth colour maps to TensorBoard and workdir/images
+      'tensorboard': True,
+      'csv': True,
+      'progress_bar': True,
+  })
+
+  # ---------------------------------------------------------------- devices
+  c.devices = ml_collections.ConfigDict({
+      # Multi-host: set coordinator_address (or rely on the cluster environment that
+      # jax.distributed.initialize() auto-detects) to start jax.distributed.
+      'distributed': False,
+      'coordinator_address': '',
+      'num_processes': None,
+      'process_id': None,
+      'local_device_ids': None,
+  })
+
+  # ---------------------------------------------------------------- evaluation
+  c.eval = ml_collections.ConfigDict({
+      'batch_size': 16,
+      'pose_sequences': (1, 2),
+      'snippet_length': 5,
+      'min_depth': 1e-3,
+      'max_depth': 150.0,
+      'export_images': True,
+  })
+  return c

@@ -1,0 +1,6 @@
+"""The one error type of the data side: every message names the file and, where there is one,
+the split line that asked for it."""
+
+
+class DataError(ValueError):
+  """A split line, image, depth map or pose file is missing, malformed or of the wrong size."""

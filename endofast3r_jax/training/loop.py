@@ -1,0 +1,323 @@
+"""``train_and_evaluate``: the whole run, from initialisation or a checkpoint to the summary.
+
+Sections, in order: devices → task (model, objective, data) → state (restore or init) →
+compiled step → loop (step, logging, images, checkpoints, validation every epoch) → summary.
+
+Resume order: the latest checkpoint in ``<workdir>/checkpoints`` if there is one (or an error
+with ``resume=True`` if there is none), else a fresh initialisation from the config's
+pretrained checkpoints. The data position is the step: ``train_batches(start_step=step)``
+replays the same batches, and step ``s`` draws its randomness from ``fold_in(rng, s)``, so a
+resumed run is bitwise the uninterrupted one.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable, Iterator, Mapping
+import dataclasses
+import functools
+import json
+import logging
+import math
+import os
+import time
+from typing import Any
+
+import jax
+import ml_collections
+import numpy as np
+from tqdm.contrib import logging as tqdm_logging
+
+from endofast3r_jax.evaluation import depth_metrics
+from endofast3r_jax.training import checkpoint as ckpt_lib
+from endofast3r_jax.training import metrics_writer
+from endofast3r_jax.training import optim
+from endofast3r_jax.training import partition
+from endofast3r_jax.training import progress
+from endofast3r_jax.training import state as state_lib
+from endofast3r_jax.training import step as step_lib
+
+PyTree = Any
+log = logging.getLogger(__name__)
+
+
+class TrainingDivergedError(RuntimeError):
+  """Raised after ``optim.max_consecutive_skips`` non-finite updates in a row."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Task:
+  """What the loop trains; every piece is a pure function (tests pass a toy one).
+
+  Attributes:
+    init_variables: rng → ``{'params', 'batch_stats'}`` (traced under ``jax.jit``).
+    load_pretrained: host-side fill of fresh variables from pretrained checkpoints.
+    flow_loss, main_loss: ``(params, batch_stats, batch, rng) -> (loss, aux)``.
+    predict_depth: ``(variables, images01 [B,H,W,3]) -> disp [B,H,W,1]`` in (0, 1), or None.
+    train_batches: ``(start_step, process_index, process_count) -> iterator`` of host batches.
+    eval_batches: ``() -> iterable`` of validation batches with ``depth_gt``, or None.
+    steps_per_epoch: optimisation steps per epoch.
+    patterns: ``{'flow': regexes, 'main': regexes}`` of the trainable leaves of each phase.
+  """
+  init_variables: Callable[[jax.Array], dict[str, PyTree]]
+  load_pretrained: Callable[[dict[str, PyTree]], dict[str, PyTree]]
+  flow_loss: step_lib.LossFn
+  main_loss: step_lib.LossFn
+  predict_depth: Callable[[dict[str, PyTree], jax.Array], jax.Array] | None
+  train_batches: Callable[[int, int, int], Iterator[dict[str, np.ndarray]]]
+  eval_batches: Callable[[], Iterable[dict[str, np.ndarray]]] | None
+  steps_per_epoch: int
+  patterns: dict[str, tuple[str, ...]]
+
+
+def endofast3r_task(config: ml_collections.ConfigDict) -> Task:
+  """The real task: Endo-FASt3r's model, objective and data pipeline from ``config``."""
+  # pylint: disable=g-import-not-at-top
+  from endofast3r_jax import objective
+  from endofast3r_jax.data import pipeline
+  from endofast3r_jax.models import endofast3r
+  # pylint: enable=g-import-not-at-top
+  model = endofast3r.build_model(config)
+  steps_per_epoch = config.optim.steps_per_epoch or pipeline.steps_per_epoch(config)
+
+  def train_batches(start_step, process_index, process_count):
+    return pipeline.train_batches(config, start_step=start_step, process_index=process_index,
+                                  process_count=process_count)
+
+  def eval_batches():
+    return pipeline.eval_batches(config, config.data.val_split, config.eval.batch_size)
+
+  return Task(
+      init_variables=lambda rng: endofast3r.init_variables(model, rng, config),
+      load_pretrained=lambda variables: endofast3r.load_pretrained(variables, config.model),
+      flow_loss=functools.partial(objective.flow_phase_loss, model=model, loss_cfg=config.loss),
+      main_loss=functools.partial(objective.main_phase_loss, model=model, loss_cfg=config.loss),
+      predict_depth=functools.partial(objective.predict_depth, model=model),
+      train_batches=train_batches,
+      eval_batches=eval_batches,
+      steps_per_epoch=int(steps_per_epoch),
+      patterns=optim.phase_patterns(config),
+  )
+
+
+def initialize_distributed(devices_cfg: ml_collections.ConfigDict) -> None:
+  """``jax.distributed.initialize`` from ``config.devices``; call before any JAX computation.
+
+  With ``distributed`` True and no coordinator address, JAX auto-detects the cluster
+  (TPU pods, Slurm, Open MPI, Kubernetes).
+  """
+  if not (devices_cfg.distributed or devices_cfg.coordinator_address):
+    return
+  kwargs = {k: devices_cfg[k] for k in ('coordinator_address', 'num_processes', 'process_id',
+                                        'local_device_ids') if devices_cfg[k] not in (None, '')}
+  jax.distributed.initialize(**kwargs)
+
+
+def build_phases(task: Task, params: PyTree,
+                 optim_cfg: ml_collections.ConfigDict) -> tuple[step_lib.Phase, ...]:
+  """The two phases, each with its clipped Adam and trainable mask over ``params``' structure."""
+  losses = {'flow': task.flow_loss, 'main': task.main_loss}
+  return tuple(
+      step_lib.Phase(name=name, loss_fn=losses[name],
+                     tx=optim.phase_optimizer(params, task.patterns[name],
+                                              optim_cfg.grad_clip_norm),
+                     mask=partition.trainable_mask(params, task.patterns[name]))
+      for name in optim.PHASES)
+
+
+def _is_better(metric: str, value: float, best: float | None) -> bool:
+  if best is None:
+    return True
+  return value > best if metric in ckpt_lib.HIGHER_IS_BETTER else value < best
+
+
+def _to_host(tree: PyTree) -> PyTree:
+  return jax.tree.map(lambda x: np.asarray(jax.device_get(x)), tree)
+
+
+class _Validator:
+  """AbsRel with per-image median scaling on the validation split (depth_metrics protocol)."""
+
+  def __init__(self, task: Task, config: ml_collections.ConfigDict,
+               mesh: step_lib.DataParallel):
+    self.task = task
+    self.config = config
+    self.mesh = mesh
+    self.predict = jax.jit(task.predict_depth) if task.predict_depth else None
+
+  def __call__(self, variables: PyTree) -> dict[str, float]:
+    if self.predict is None or self.task.eval_batches is None:
+      return {}
+    acc = depth_metrics.DepthAccumulator(min_depth=self.config.eval.min_depth,
+                                         max_depth=self.config.eval.max_depth)
+    size = self.config.eval.batch_size
+    for batch in self.task.eval_batches():
+      if 'depth_gt' not in batch:
+        return {}
+      images = np.asarray(batch['frames'])[:, 0]
+      n = images.shape[0]
+      if n < size:  # pad the last batch: one compiled shape for the whole split
+        images = np.concatenate([images, np.repeat(images[-1:], size - n, axis=0)])
+      disp = np.asarray(self.predict(variables, self.mesh.replicate(images)))[:n]
+      scaled = depth_metrics.disp_to_scaled_disp(disp[..., 0], self.config.model.depth.min_depth,
+                                                 self.config.model.depth.max_depth)
+      acc.add_batch(scaled, np.asarray(batch['depth_gt']))
+    return acc.summary() if acc.errors else {}
+
+
+def _config_json(config: ml_collections.ConfigDict) -> dict[str, Any]:
+  return json.loads(config.to_json_best_effort())
+
+
+def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
+                       task: Task | None = None,
+                       resume: bool | None = None) -> progress.RunSummary:
+  """Trains ``config`` in ``workdir``; returns the run summary (also printed and logged).
+
+  Args:
+    config: a full config (``configs/default.py`` fields).
+    workdir: checkpoints, ``metrics.csv``, TensorBoard events and images go here.
+    task: the model/objective/data to train; default :func:`endofast3r_task`.
+    resume: None resumes from the workdir when it holds a checkpoint; True requires one;
+      False refuses to overwrite one.
+  """
+  t_start = time.time()
+  os.makedirs(workdir, exist_ok=True)
+  is_main = jax.process_index() == 0
+
+  # ---------------------------------------------------------------- devices
+  mesh = step_lib.DataParallel.create()
+  mesh.check_batch_size(config.optim.batch_size)
+  if config.optim.batch_size % jax.process_count():
+    raise ValueError(f'config.optim.batch_size={config.optim.batch_size} is not divisible by '
+                     f'{jax.process_count()} processes')
+  log.info('data mesh: %d devices on %d process(es); global batch %d', mesh.num_devices,
+           jax.process_count(), config.optim.batch_size)
+
+  # ---------------------------------------------------------------- task and state
+  task = task or endofast3r_task(config)
+  steps_per_epoch = task.steps_per_epoch
+  total_steps = config.optim.epochs * steps_per_epoch
+  init_rng, train_rng = jax.random.split(jax.random.PRNGKey(config.seed))
+  abstract_vars = jax.eval_shape(task.init_variables, init_rng)
+  phases = build_phases(task, abstract_vars['params'], config.optim)
+  txs = {p.name: p.tx for p in phases}
+  create_state = lambda variables: state_lib.create(variables, txs, train_rng)
+  abstract_state = mesh.abstract(jax.eval_shape(create_state, abstract_vars))
+
+  checkpointer = ckpt_lib.Checkpointer.from_config(workdir, config.checkpoint)
+  latest = checkpointer.latest_step()
+  if resume and latest is None:
+    raise FileNotFoundError(f'--resume: no checkpoint in {checkpointer.directory}')
+  if resume is False and latest is not None:
+    raise FileExistsError(f'{checkpointer.directory} already holds step {latest}; resume or '
+                          'choose another workdir')
+  best = {'step': None, 'value': None}
+  if latest is not None:
+    state, position = checkpointer.restore(abstract_state, latest)
+    best = {'step': position.get('best_step'), 'value': position.get('best_value')}
+    if position.get('steps_per_epoch') not in (None, steps_per_epoch):
+      log.warning('resuming with %d steps per epoch; the checkpoint was written with %s',
+                  steps_per_epoch, position['steps_per_epoch'])
+    log.info('resumed from %s at step %d', checkpointer.directory, latest)
+  else:
+    variables = jax.jit(task.init_variables, out_shardings=mesh.replicated)(init_rng)
+    variables = mesh.replicate(task.load_pretrained(variables))
+    state = jax.jit(create_state, out_shardings=mesh.replicated)(variables)
+  start_step = int(jax.device_get(state.step))
+
+  # ---------------------------------------------------------------- step, writers, data
+  schedule = optim.schedule_from_config(config.optim, steps_per_epoch)
+  train_step = mesh.jit_step(step_lib.make_train_step(phases, schedule))
+  validate = _Validator(task, config, mesh)
+  writer = metrics_writer.MetricsWriter(
+      workdir, tensorboard=config.logging.tensorboard, use_csv=config.logging.csv,
+      resume_step=start_step if latest is not None else None, active=is_main)
+  batches = task.train_batches(start_step, jax.process_index(), jax.process_count())
+  bar = progress.ProgressBar(total_steps, start_step,
+                             enabled=config.logging.progress_bar and is_main)
+  config_json = _config_json(config)
+  evals: list[tuple[int, dict[str, float]]] = []
+  last_train: dict[str, float] = {}
+  window: list[dict[str, float]] = []
+
+  def position(step: int) -> dict[str, Any]:
+    return {'step': step, 'epoch': step // steps_per_epoch, 'steps_per_epoch': steps_per_epoch,
+            'global_batch': config.optim.batch_size, 'best_step': best['step'],
+            'best_value': best['value'], 'best_metric': config.checkpoint.best_metric}
+
+  def handle(step: int, metrics: dict[str, jax.Array], outputs, frames) -> None:
+    """Host-side work for a finished step (fetched one step late, so dispatch never waits)."""
+    nonlocal last_train
+    host = {k: float(v) for k, v in _to_host(metrics).items()}
+    last_train = host
+    if host['skipped']:
+      log.warning('step %d: non-finite loss or gradient, update skipped (%d in a row, %d in '
+                  'total)', step, host['consecutive_skips'], host['total_skips'])
+      if host['consecutive_skips'] >= config.optim.max_consecutive_skips:
+        raise TrainingDivergedError(
+            f'stopping at step {step}: {int(host["consecutive_skips"])} updates in a row had a '
+            f'non-finite loss or gradient (optim.max_consecutive_skips='
+            f'{config.optim.max_consecutive_skips}). The last good checkpoint is step '
+            f'{checkpointer.latest_step()} in {checkpointer.directory}; check the data and '
+            'consider a lower optim.learning_rate.')
+    window.append(host)
+    bar.update(1, {'loss': host['main/loss'], 'flow': host['flow/loss']})
+    if step % config.logging.every_steps == 0 or step == total_steps:
+      means = {k: float(np.mean([w[k] for w in window])) for k in host}
+      means.update(lr=host['lr'], total_skips=host['total_skips'])
+      writer.scalars(step, means, 'train')
+      window.clear()
+    if (config.logging.images_every_steps and step % config.logging.images_every_steps == 0
+        and 'disp0' in outputs):
+      writer.depth_images(step, np.asarray(jax.device_get(outputs['disp0'])), frames)
+
+  # ---------------------------------------------------------------- loop
+  pending = None
+  step = start_step
+  with tqdm_logging.logging_redirect_tqdm():
+    try:
+      while step < total_steps:
+        local = next(batches)
+        state, metrics, outputs = train_step(state, mesh.shard_batch(local))
+        step += 1
+        if pending is not None:
+          handle(*pending)
+        image_step = (config.logging.images_every_steps
+                      and step % config.logging.images_every_steps == 0)
+        pending = (step, metrics, outputs, local['frames'][:, 0] if image_step else None)
+        epoch_end = step % steps_per_epoch == 0 or step == total_steps
+        if epoch_end or step % config.checkpoint.every_steps == 0:
+          handle(*pending)
+          pending = None
+        val_metrics = None
+        if epoch_end:
+          val_metrics = validate(state.variables)
+          if val_metrics:
+            evals.append((step, val_metrics))
+            writer.scalars(step, val_metrics, 'val')
+            value = val_metrics[config.checkpoint.best_metric]
+            if _is_better(config.checkpoint.best_metric, value, best['value']):
+              best = {'step': step, 'value': float(value)}
+            log.info('epoch %d (step %d): val %s', step // steps_per_epoch, step,
+                     ', '.join(f'{k}={v:.4f}' for k, v in val_metrics.items()
+                               if k in depth_metrics.METRIC_NAMES))
+        if epoch_end or step % config.checkpoint.every_steps == 0:
+          checkpointer.save(state, data_position=position(step), config_json=config_json,
+                            metrics=({k: v for k, v in val_metrics.items()
+                                      if isinstance(v, float) and math.isfinite(v)}
+                                     if val_metrics else None))
+      if pending is not None:
+        handle(*pending)
+    finally:
+      bar.close()
+      checkpointer.close()
+      writer.close()
+
+  summary = progress.RunSummary(
+      workdir=workdir, first_step=start_step, last_step=step,
+      seconds=time.time() - t_start, total_skips=int(jax.device_get(state.total_skips)),
+      last_train=last_train, evals=evals, best_metric=config.checkpoint.best_metric,
+      best_step=best['step'], best_value=best['value'], checkpoint_dir=checkpointer.directory)
+  if is_main:
+    log.info('\n%s', summary.format())
+  return summary

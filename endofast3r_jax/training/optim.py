@@ -1,0 +1,78 @@
+"""The two optimizers of the reference trainer and their StepLR schedule, in optax.
+
+Endo-FASt3r (endofast3r_reference.md §6.1) trains with two Adams on every batch:
+
+- phase ``flow`` (the reference's optimizer_0): the optical-flow ("position") networks;
+- phase ``main`` (optimizer_1): the depth, pose and appearance-flow ("transform") trainables.
+
+Both use lr 1e-4, torch ``StepLR(step_size=10 epochs, gamma=0.1)`` stepped once per epoch and
+``clip_grad_norm_(1.0)``. Only the trainable partition (regexes of ``config.trainable``) moves.
+
+The learning rate is applied by the train step from the *global* step (``lr(step) * update``)
+instead of living inside the optax chain: optax's schedule counter only advances on applied
+updates, so after a skipped non-finite update it would drift from the epoch-based StepLR, which
+depends on the step alone.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import ml_collections
+import optax
+
+from endofast3r_jax.training import partition
+
+PHASES = ('flow', 'main')
+
+
+def phase_patterns(config: ml_collections.ConfigDict) -> dict[str, tuple[str, ...]]:
+  """The trainable-parameter regexes of each phase, from ``config.trainable``."""
+  t = config.trainable
+  return {
+      'flow': tuple(t.optical_flow),
+      'main': tuple(t.depth) + tuple(t.pose) + tuple(t.appearance_flow),
+  }
+
+
+def step_lr_schedule(learning_rate: float, lr_step_epochs: int, lr_gamma: float,
+                     steps_per_epoch: int) -> optax.Schedule:
+  """torch StepLR stepped per epoch, as a function of the optimisation step.
+
+  lr(step) = learning_rate * lr_gamma ** floor(step / (lr_step_epochs * steps_per_epoch)).
+  """
+  if steps_per_epoch <= 0 or lr_step_epochs <= 0:
+    raise ValueError(f'steps_per_epoch ({steps_per_epoch}) and lr_step_epochs '
+                     f'({lr_step_epochs}) must be positive')
+  return optax.exponential_decay(
+      init_value=learning_rate, transition_steps=lr_step_epochs * steps_per_epoch,
+      decay_rate=lr_gamma, staircase=True)
+
+
+def schedule_from_config(optim_cfg: ml_collections.ConfigDict,
+                         steps_per_epoch: int) -> optax.Schedule:
+  return step_lr_schedule(optim_cfg.learning_rate, optim_cfg.lr_step_epochs, optim_cfg.lr_gamma,
+                          steps_per_epoch)
+
+
+def adam_direction(grad_clip_norm: float | None) -> optax.GradientTransformation:
+  """Clip by global norm, then the Adam direction m_hat / (sqrt(v_hat) + eps), before the lr.
+
+  optax clips to ``g * c / max(|g|, c)``; torch's ``clip_grad_norm_`` uses ``c / (|g| + 1e-6)``:
+  the two differ by < 1e-6 relative, only on clipped steps.
+  """
+  parts = []
+  if grad_clip_norm:
+    parts.append(optax.clip_by_global_norm(grad_clip_norm))
+  parts.append(optax.scale_by_adam(b1=0.9, b2=0.999, eps=1e-8))
+  return optax.chain(*parts)
+
+
+def phase_optimizer(params, patterns: Sequence[str],
+                    grad_clip_norm: float | None) -> optax.GradientTransformation:
+  """One phase's optimizer over the full params tree: frozen leaves get no state, zero update.
+
+  The global-norm clip inside sees only the trainable leaves, as torch's ``clip_grad_norm_``
+  over the optimizer's parameters does.
+  """
+  return partition.partition_optimizer(adam_direction(grad_clip_norm), params, tuple(patterns))

@@ -1,0 +1,165 @@
+"""The two-phase train step, written for one device, and its data-parallel jit wrapper.
+
+On each batch (endofast3r_reference.md §5.2-§5.3): first the optical-flow phase updates the
+flow networks, then the main phase, with the flow networks already updated and their new
+BatchNorm statistics, updates the depth, pose and appearance-flow trainables.
+
+Data parallelism is ``jax.jit`` over a 1-D ``data`` mesh of every device of every host: the
+batch is sharded along its first axis, the state is replicated, and XLA inserts the gradient
+all-reduce. Batch means inside the loss (BatchNorm statistics included) are therefore over the
+global batch, so any device count gives the single-device losses. Nothing else in the package
+knows how many devices there are.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+import dataclasses
+from typing import Any
+
+import jax
+from jax.sharding import NamedSharding, PartitionSpec as P
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from endofast3r_jax.training.state import TrainState
+
+PyTree = Any
+# (params, batch_stats, batch, rng) -> (loss, {'metrics', 'batch_stats', 'outputs'})
+LossFn = Callable[[PyTree, PyTree, Mapping[str, jax.Array], jax.Array],
+                  tuple[jax.Array, dict[str, Any]]]
+StepFn = Callable[[TrainState, Mapping[str, jax.Array]],
+                  tuple[TrainState, dict[str, jax.Array], dict[str, jax.Array]]]
+
+
+@dataclasses.dataclass(frozen=True)
+class Phase:
+  """One phase of the step: its loss, optimizer and static trainable mask (bool pytree)."""
+  name: str
+  loss_fn: LossFn
+  tx: optax.GradientTransformation
+  mask: PyTree
+
+
+def _freeze(params: PyTree, mask: PyTree) -> PyTree:
+  # No gradient flows into frozen weights, so XLA never computes their weight gradients.
+  return jax.tree.map(lambda m, p: p if m else jax.lax.stop_gradient(p), mask, params)
+
+
+def _trainable_leaves(tree: PyTree, mask: PyTree) -> list[jax.Array]:
+  return [x for m, x in zip(jax.tree.leaves(mask), jax.tree.leaves(tree)) if m]
+
+
+def _all_finite(leaves: list[jax.Array]) -> jax.Array:
+  flags = [jnp.all(jnp.isfinite(x)) for x in leaves]
+  return jnp.all(jnp.stack(flags)) if flags else jnp.array(True)
+
+
+def _select(ok: jax.Array, new: PyTree, old: PyTree) -> PyTree:
+  return jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, old)
+
+
+def _run_phase(phase: Phase, lr: jax.Array, params: PyTree, batch_stats: PyTree,
+               opt_state: optax.OptState, batch: Mapping[str, jax.Array], rng: jax.Array):
+  """One optimizer step; a non-finite loss or gradient leaves everything as it was."""
+
+  def loss_of(p):
+    return phase.loss_fn(_freeze(p, phase.mask), batch_stats, batch, rng)
+
+  (loss, aux), grads = jax.value_and_grad(loss_of, has_aux=True)(params)
+  trainable_grads = _trainable_leaves(grads, phase.mask)
+  ok = jnp.isfinite(loss) & _all_finite(trainable_grads)
+  direction, new_opt_state = phase.tx.update(grads, opt_state, params)
+  new_params = jax.tree.map(lambda m, p, d: p - lr * d if m else p, phase.mask, params, direction)
+  new_batch_stats = aux.get('batch_stats', batch_stats)
+  params, batch_stats, opt_state = _select(
+      ok, (new_params, new_batch_stats, new_opt_state), (params, batch_stats, opt_state))
+  metrics = {f'{phase.name}/{k}': v for k, v in aux.get('metrics', {}).items()}
+  metrics[f'{phase.name}/loss'] = loss
+  metrics[f'{phase.name}/grad_norm'] = optax.global_norm(trainable_grads)
+  return params, batch_stats, opt_state, ok, metrics, aux.get('outputs', {})
+
+
+def make_train_step(phases: tuple[Phase, ...], schedule: optax.Schedule) -> StepFn:
+  """The single-device step: ``(state, batch) -> (state, metrics, outputs)``.
+
+  The phases run in order on the same batch; each sees the params and batch statistics left
+  by the one before. ``outputs`` are the last phase's small outputs (e.g. ``disp0``).
+  """
+
+  def train_step(state: TrainState, batch: Mapping[str, jax.Array]):
+    lr = jnp.asarray(schedule(state.step), jnp.float32)
+    step_rng = jax.random.fold_in(state.rng, state.step)
+    params, batch_stats = state.params, state.batch_stats
+    opt_state = dict(state.opt_state)
+    metrics, outputs, all_ok = {'lr': lr}, {}, jnp.array(True)
+    for i, phase in enumerate(phases):
+      params, batch_stats, opt_state[phase.name], ok, phase_metrics, outputs = _run_phase(
+          phase, lr, params, batch_stats, opt_state[phase.name], batch,
+          jax.random.fold_in(step_rng, i))
+      metrics.update(phase_metrics)
+      metrics[f'{phase.name}/skipped'] = (~ok).astype(jnp.int32)
+      all_ok &= ok
+    skipped = (~all_ok).astype(jnp.int32)
+    consecutive = jnp.where(all_ok, 0, state.consecutive_skips + 1).astype(jnp.int32)
+    new_state = state.replace(
+        step=state.step + 1, params=params, batch_stats=batch_stats, opt_state=opt_state,
+        consecutive_skips=consecutive, total_skips=state.total_skips + skipped)
+    metrics.update(skipped=skipped, consecutive_skips=consecutive,
+                   total_skips=new_state.total_skips)
+    return new_state, metrics, outputs
+
+  return train_step
+
+
+@dataclasses.dataclass(frozen=True)
+class DataParallel:
+  """A 1-D ``data`` mesh over all devices (all hosts): batch sharded on axis 0, state replicated."""
+  mesh: jax.sharding.Mesh
+
+  @classmethod
+  def create(cls, devices: list[jax.Device] | None = None) -> 'DataParallel':
+    devices = jax.devices() if devices is None else devices
+    mesh = jax.sharding.Mesh(np.asarray(devices), ('data',))
+    return cls(mesh)
+
+  @property
+  def num_devices(self) -> int:
+    return self.mesh.size
+
+  @property
+  def replicated(self) -> NamedSharding:
+    return NamedSharding(self.mesh, P())
+
+  @property
+  def batch_sharding(self) -> NamedSharding:
+    return NamedSharding(self.mesh, P('data'))
+
+  def check_batch_size(self, global_batch: int) -> None:
+    if global_batch % self.num_devices:
+      raise ValueError(f'config.optim.batch_size={global_batch} is not divisible by the '
+                       f'{self.num_devices} devices of the data mesh')
+
+  def replicate(self, tree: PyTree) -> PyTree:
+    """Places host or device values replicated on every device (same value on every host)."""
+    return jax.device_put(tree, self.replicated)
+
+  def abstract(self, tree: PyTree) -> PyTree:
+    """ShapeDtypeStructs with the replicated sharding: a restore target for any device count."""
+    return jax.tree.map(
+        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=self.replicated), tree)
+
+  def shard_batch(self, local_batch: Mapping[str, np.ndarray]) -> dict[str, jax.Array]:
+    """This host's slice of the global batch → global arrays sharded along the batch axis."""
+    def put(x):
+      x = np.asarray(x)
+      global_shape = (x.shape[0] * jax.process_count(),) + x.shape[1:]
+      return jax.make_array_from_process_local_data(self.batch_sharding, x, global_shape)
+    return {k: put(v) for k, v in local_batch.items()}
+
+  def jit_step(self, train_step: StepFn) -> Callable:
+    """The step compiled once: the state buffers are donated and come back replicated."""
+    return jax.jit(train_step, in_shardings=(self.replicated, self.batch_sharding),
+                   out_shardings=(self.replicated, self.replicated, self.replicated),
+                   donate_argnums=(0,))

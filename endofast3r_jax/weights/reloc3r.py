@@ -1,0 +1,132 @@
+"""Import Reloc3r checkpoints (``Reloc3r-{224,512}.pth``, HF ``model.safetensors``) without torch.
+
+Key map (models.md §B.7, 606 keys): ``enc_blocks.{i}.*`` → ``enc_blocks_{i}/*``,
+``dec_blocks.{i}.*`` → ``dec_blocks_{i}/*``, ``pose_head.res_conv.{j}.res_conv{k}`` →
+``head/res_conv_{j}/res_conv{k}``, ``pose_head.more_mlps.{0,2}`` → ``head/more_mlps_{0,2}``;
+Linear weights are transposed, Conv weights go OIHW → HWIO, LayerNorm ``weight`` → ``scale``.
+As Endo-FASt3r's ``load_state_dict`` does, ``dec_blocks2.*`` replaces ``dec_blocks.*`` (a
+DUSt3R-style file) and ``head4.*`` is renamed ``head.*``, which we read as the pose head.
+
+``head='reloc3rx'`` discards the checkpoint's head and keeps the new head's fresh init (the
+reference builds a new ``PoseHead`` after loading); adapter parameters are always fresh.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import traverse_util
+
+from endofast3r_jax.models.reloc3r import HEADS, Reloc3r
+from endofast3r_jax.weights import common
+from endofast3r_jax.weights.errors import CheckpointError
+
+_LIST_INDEX = re.compile(r'(enc_blocks|dec_blocks|res_conv|more_mlps)\.(\d+)(?=\.|$)')
+_HEAD_PREFIXES = ('pose_head.', 'head.')
+
+
+def _apply_renames(sd: Mapping[str, np.ndarray], source: str | Path) -> dict[str, np.ndarray]:
+  """``dec_blocks2`` over ``dec_blocks``, ``head4`` → ``head``, then one head prefix."""
+  out = {k: v for k, v in sd.items() if not k.startswith('dec_blocks2')}
+  for key, value in sd.items():
+    if key.startswith('dec_blocks2'):
+      out['dec_blocks' + key[len('dec_blocks2'):]] = value
+  for key in [k for k in out if k.startswith('head4')]:
+    out['head' + key[len('head4'):]] = out.pop(key)
+  prefixes = {p for p in _HEAD_PREFIXES for k in out if k.startswith(p)}
+  if len(prefixes) > 1:
+    raise CheckpointError(f'{source}: the checkpoint holds two pose heads ({sorted(prefixes)})')
+  return out
+
+
+def _flax_path(key: str, value: np.ndarray) -> tuple[str, np.ndarray]:
+  module, _, leaf = key.rpartition('.')
+  for prefix in _HEAD_PREFIXES:
+    if module.startswith(prefix) or module == prefix[:-1]:
+      module = 'head' + module[len(prefix) - 1:]
+  module = _LIST_INDEX.sub(r'\1_\2', module).replace('.', '/')
+  if leaf == 'bias':
+    return f'{module}/bias', value
+  if leaf != 'weight':
+    return f'{module}/{leaf}', value
+  if value.ndim == 4:
+    return f'{module}/kernel', common.conv(value)
+  if value.ndim == 2:
+    return f'{module}/kernel', common.linear(value)
+  return f'{module}/scale', value  # LayerNorm
+
+
+def convert_reloc3r_state_dict(sd: Mapping[str, np.ndarray],
+                               source: str | Path = '<state dict>') -> dict[str, np.ndarray]:
+  """Flat torch Reloc3r state dict → flat Flax ``{'enc_blocks_0/attn/qkv/kernel': array}``."""
+  converted = {}
+  for key, value in _apply_renames(sd, source).items():
+    path, array = _flax_path(key, np.asarray(value))
+    converted[path] = array
+  return converted
+
+
+def _placeholder(leaf: jax.ShapeDtypeStruct) -> np.ndarray:
+  """A zero-memory array with the leaf's shape and dtype (``fill_params`` only reads those)."""
+  return np.broadcast_to(np.zeros((), leaf.dtype), leaf.shape)
+
+
+def _fresh_params(model: Reloc3r, rng: jax.Array, keep: Callable[[str], bool]) -> dict[str, Any]:
+  """Initialise only the leaves ``keep`` selects (XLA drops the rest of the init)."""
+  dummy = jnp.zeros((1, model.patch_size, model.patch_size, 3), jnp.float32)
+
+  def init(key: jax.Array) -> dict[str, jax.Array]:
+    flat = traverse_util.flatten_dict(model.init(key, dummy, dummy)['params'], sep='/')
+    return {k: v for k, v in flat.items() if keep(k)}
+
+  return jax.jit(init)(rng)
+
+
+def load_reloc3r(path: str | Path, head: str = 'reloc3r', *, strict: bool = True, seed: int = 0,
+                 **overrides: Any) -> tuple[Reloc3r, dict[str, Any]]:
+  """Build Reloc3r (or Reloc3rX with ``head='reloc3rx'``) and fill it from a checkpoint file.
+
+  ``overrides`` are :class:`Reloc3r` fields (``dtype``, ``remat``, adapters, sizes). Missing,
+  unexpected and mis-shaped keys raise :class:`CheckpointError` naming them; with
+  ``strict=False`` unexpected keys (e.g. a DUSt3R file's ``downstream_head*``) are logged and
+  dropped instead. Fresh leaves (the reloc3rx head, adapters) are initialised from ``seed``.
+  """
+  if head not in HEADS:
+    raise ValueError(f'unknown Reloc3r head {head!r}; expected one of {HEADS}')
+  model = Reloc3r(head=head, **overrides)
+  converted = convert_reloc3r_state_dict(common.read_state_dict(path), path)
+
+  def fresh(k: str) -> bool:
+    return '/adapter/' in k or (head == 'reloc3rx' and k.startswith('head/'))
+
+  if head == 'reloc3rx':
+    dropped = [k for k in converted if k.startswith('head/')]
+    if dropped:
+      logging.info('%s: reloc3rx discards the checkpoint pose head (%d arrays) and keeps a fresh '
+                   'one, as Endo-FASt3r does', path, len(dropped))
+    converted = {k: v for k, v in converted.items() if not k.startswith('head/')}
+
+  dummy = jax.ShapeDtypeStruct((1, model.patch_size, model.patch_size, 3), jnp.float32)
+  shapes = jax.eval_shape(model.init, jax.random.PRNGKey(0), dummy, dummy)['params']
+  flat_shapes = traverse_util.flatten_dict(shapes, sep='/')
+  if not strict:
+    unexpected = sorted(k for k in converted if k not in flat_shapes)
+    if unexpected:
+      logging.warning('%s: ignoring %d unexpected keys: %s', path, len(unexpected),
+                      ', '.join(unexpected))
+      converted = {k: v for k, v in converted.items() if k in flat_shapes}
+
+  fresh_leaves = _fresh_params(model, jax.random.PRNGKey(seed), fresh) if any(
+      fresh(k) for k in flat_shapes) else {}
+  template = {k: fresh_leaves[k] if k in fresh_leaves else _placeholder(v)
+              for k, v in flat_shapes.items()}
+  params = common.fill_params(traverse_util.unflatten_dict(template, sep='/'), converted, path,
+                              allow_missing=fresh_leaves.keys())
+  return model, {'params': jax.tree.map(jnp.asarray, params)}

@@ -1,5 +1,6 @@
 """PEFT adapters as drop-in replacements for a frozen ``nn.Dense``: LoRA, Vector-LoRA, DoRA, MoRA
-and the paper's DoMoRA (Eq. 5), plus rank vectors, merging and checkpoint conversion.
+and the paper's DoMoRA (Eq. 6 of the paper source, ``eq:DoMoRA``), plus rank vectors, merging
+and checkpoint conversion.
 
 Contract used by the backbones (dinov2, croco):
 
@@ -10,13 +11,16 @@ Contract used by the backbones (dinov2, croco):
 - With an adapter the frozen ``kernel``/``bias`` keep those names and every adapter parameter
   lives in a sub-dict ``adapter/`` so that one regex (``.*/adapter/.*``) selects them all:
 
-  | leaf                     | shape     | init                     | kinds               |
-  |--------------------------|-----------|--------------------------|---------------------|
-  | ``adapter/lora_a``       | (in, r)   | U(-1/sqrt(in), 1/sqrt(in)) | lora, vector_lora, dora, domora |
-  | ``adapter/lora_b``       | (r, out)  | zeros                    | lora, vector_lora, dora, domora |
-  | ``adapter/magnitude_delta`` | (out,) | zeros                    | dora, domora        |
-  | ``adapter/bias_delta``   | (out,)    | zeros                    | dora, domora        |
-  | ``adapter/mora_m``       | (r_hat, r_hat) | zeros               | mora, domora        |
+  ==========================  ==============  ========================  ======================
+  leaf                        shape           init                      kinds
+  ==========================  ==============  ========================  ======================
+  ``adapter/lora_a``          (in, r)         U(+-1/sqrt(in))           lora, vector_lora,
+                                                                        dora, domora
+  ``adapter/lora_b``          (r, out)        zeros                     same
+  ``adapter/magnitude_delta`` (out,)          zeros                     dora, domora
+  ``adapter/bias_delta``      (out,)          zeros                     dora, domora
+  ``adapter/mora_m``          (r_hat, r_hat)  zeros                     mora, domora
+  ==========================  ==============  ========================  ======================
 
   ``lora_a``/``lora_b``/``mora_m`` are stored in Dense layout (inputs first): torch's
   ``lora_A`` (r, in), ``lora_B`` (out, r) and MoRA's ``lora_A.weight`` (r_hat, r_hat) transposed.
@@ -29,8 +33,8 @@ What the offset buys: the frozen ``kernel``/``bias`` are filled from a checkpoin
 ``init``, and whatever W0 is loaded, a fresh adapter gives W = W0 and b = b0 exactly, with no
 re-initialisation pass to remember.
 
-The MoRA branch (Eq. 5's f_decomp(M f_comp(x))) sees ``x`` through dropout (rate 0.01 in the
-reference, ``'dropout'`` RNG) when ``train`` is True; the DoRA/LoRA branch has no dropout.
+The MoRA branch f_decomp(M f_comp(x)) sees ``x`` through dropout (rate 0.01 in the reference,
+``'dropout'`` RNG) when ``train`` is True; the DoRA/LoRA branch has no dropout.
 """
 
 from __future__ import annotations
@@ -225,7 +229,7 @@ def mora_delta(x: jnp.ndarray, mora_m: jnp.ndarray, out_features: int,
 def dora_weight(kernel: jnp.ndarray, lora_a: jnp.ndarray, lora_b: jnp.ndarray,
                 magnitude_delta: jnp.ndarray, scale: float = 1.0,
                 detach_norm: bool = False) -> jnp.ndarray:
-  """Eq. 3: W' = m (W0 + s A B) / ||W0 + s A B||, one norm per output unit (axis 0 of (in, out)).
+  """Paper Eq. 4: W' = m (W0 + s A B) / ||W0 + s A B||, one norm per output unit (axis 0).
 
   m = stop_gradient(||W0||) + magnitude_delta (see the module docstring). ``detach_norm`` is the
   DoRA paper's trick (§4.3): no gradient through ||W0 + s A B||; the reference keeps it.
@@ -271,8 +275,8 @@ class AdaptedDense(nn.Module):
   """A frozen Dense W0 x + b0, optionally adapted by LoRA / DoRA / MoRA / DoMoRA.
 
   y = W' x + b' + [f_decomp(M f_comp(dropout(x)))]  with
-  lora: W' = W0 + s A B, b' = b0;  dora: W' = Eq. 3, b' = b0 + bias_delta;
-  mora: W' = W0, b' = b0;  domora: dora + the MoRA term (Eq. 5).
+  lora: W' = W0 + s A B, b' = b0;  dora: W' = paper Eq. 4, b' = b0 + bias_delta;
+  mora: W' = W0, b' = b0;  domora: dora + the MoRA term (paper Eq. 6).
   """
   features: int
   adapter: AdapterSpec | None = None

@@ -25,13 +25,9 @@ def _randomize(params, key, scale=0.05):
   """Nonzero values in every adapter leaf (a 'trained' adapter)."""
   leaves, tree = jax.tree_util.tree_flatten_with_path(params)
   keys = jax.random.split(key, len(leaves))
-  out = [v + scale * jax.random.normal(k, v.shape) if '/adapter/' in '/' + A_path(p) + '/'
-         else v for (p, v), k in zip(leaves, keys)]
+  out = [v + scale * jax.random.normal(k, v.shape) if 'adapter' in [q.key for q in p] else v
+         for (p, v), k in zip(leaves, keys)]
   return jax.tree_util.tree_unflatten(tree, out)
-
-
-def A_path(path):
-  return '/'.join(str(k.key) for k in path)
 
 
 @pytest.mark.parametrize('kind', KINDS)
@@ -57,11 +53,8 @@ def test_unadapted_is_a_dense():
                              x @ params['kernel'] + params['bias'], rtol=1e-6)
 
 
-@pytest.mark.parametrize('kind', KINDS)
-@pytest.mark.parametrize('mora_type', (6, 1))
+@pytest.mark.parametrize('kind,mora_type', [(k, 6) for k in KINDS] + [('mora', 1), ('domora', 1)])
 def test_merge_parity(kind, mora_type):
-  if mora_type == 1 and kind not in ('mora', 'domora'):
-    pytest.skip('the MoRA type only matters with a MoRA branch')
   d_in, d_out = 96, 288  # pad 4 for r_hat 10, L = 100, decompression tiles 3 times
   spec = _spec(kind, rank=6, mora_rank=10, mora_type=mora_type, lora_alpha=12.0)
   x = jax.random.normal(jax.random.PRNGKey(0), (4, d_in))

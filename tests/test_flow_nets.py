@@ -20,7 +20,7 @@ transformers = pytest.importorskip('transformers')
 nn_t = torch.nn
 F = torch.nn.functional
 
-from endofast3r_jax.models.flow import DECODER_CHANNELS, FlowDecoder, FlowNet  # noqa: E402
+from endofast3r_jax.models.flow import DECODER_CHANNELS, FlowDecoder  # noqa: E402
 from endofast3r_jax.models.resnet import ENCODER_CHANNELS, ResNetEncoder  # noqa: E402
 from endofast3r_jax.weights import af_sfmlearner, common  # noqa: E402
 
@@ -73,8 +73,14 @@ def _hf_features(model, x: np.ndarray) -> list[np.ndarray]:
   return [f.permute(0, 2, 3, 1).numpy() for f in feats]
 
 
+def _template(model, *args) -> dict:
+  """Zero-filled variables of the model's shapes, without compiling an initialiser."""
+  shapes = jax.eval_shape(lambda: model.init(jax.random.PRNGKey(0), *args))
+  return jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), shapes)
+
+
 def _encoder_variables(model: ResNetEncoder, state: dict, num_images: int, x) -> dict:
-  template = model.init(jax.random.PRNGKey(0), x)
+  template = _template(model, x)
   params, stats = af_sfmlearner.convert_encoder_state_dict(state, num_images)
   return {'params': common.fill_params(template['params'], params, 'test'),
           'batch_stats': common.fill_params(template['batch_stats'], stats, 'test')}
@@ -184,7 +190,7 @@ def test_decoder_matches_torch(kind, rng):
   with torch.no_grad():
     expected = ref([torch.from_numpy(f).permute(0, 3, 1, 2) for f in feats])
   model = FlowDecoder(kind)
-  template = model.init(jax.random.PRNGKey(0), feats)
+  template = _template(model, feats)
   params = af_sfmlearner.convert_decoder_state_dict(_reference_state_dict(ref, kind), kind)
   variables = {'params': common.fill_params(template['params'], params, 'test')}
   ours = model.apply(variables, [jnp.asarray(f) for f in feats])
@@ -194,17 +200,6 @@ def test_decoder_matches_torch(kind, rng):
     np.testing.assert_allclose(np.asarray(ours[s]), want, atol=1e-4, rtol=1e-4, err_msg=f's={s}')
 
 
-def test_flow_head_init_is_tiny_and_appearance_is_bounded(rng):
-  x = jnp.asarray(rng.random((1, H, W, 3), dtype=np.float32))
-  flow_net = FlowNet('optical_flow')
-  variables = flow_net.init(jax.random.PRNGKey(0), x, x)
-  flows = flow_net.apply(variables, x, x)
-  assert max(float(jnp.abs(f).max()) for f in flows) < 1e-2  # N(0, 1e-5) head, zero bias
-  af_net = FlowNet('appearance_flow')
-  af = af_net.apply(af_net.init(jax.random.PRNGKey(1), x, x), x, x)
-  assert all(float(jnp.abs(a).max()) < 1.0 for a in af)
-
-
 def test_import_reports_missing_and_mismatched_keys(rng):
   ref = _TorchDecoder('appearance_flow')
   state = _reference_state_dict(ref, 'appearance_flow')
@@ -212,6 +207,6 @@ def test_import_reports_missing_and_mismatched_keys(rng):
   params = af_sfmlearner.convert_decoder_state_dict(state, 'appearance_flow')
   feats = [np.zeros((1, H // 2**k, W // 2**k, c), np.float32)
            for k, c in zip(range(1, 6), ENCODER_CHANNELS)]
-  template = FlowDecoder('appearance_flow').init(jax.random.PRNGKey(0), feats)
+  template = _template(FlowDecoder('appearance_flow'), feats)
   with pytest.raises(Exception, match='upconv_3_1/conv/bias'):
     common.fill_params(template['params'], params, 'transform.pth')

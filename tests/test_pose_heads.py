@@ -44,12 +44,14 @@ def test_head_matches_torch(kind, rng):
 def test_head_param_count_and_fresh_init():
   """9,196,556 parameters for the 9-D head (models.md §B.1); reloc3rx uses torch's init."""
   tokens = jnp.zeros((1, 20, 768))
-  params = PoseHead('reloc3r').init(jax.random.PRNGKey(0), tokens, GRID)['params']
-  assert sum(x.size for x in jax.tree.leaves(params)) == 9_196_556
-  fresh = PoseHead('reloc3rx').init(jax.random.PRNGKey(0), tokens, GRID)['params']
-  bound = 1.0 / np.sqrt(1024)
-  for leaf in (fresh['fc_t']['kernel'], fresh['fc_t']['bias'], fresh['res_conv_0']['res_conv1']['kernel']):
-    assert np.max(np.abs(leaf)) <= bound and np.max(np.abs(leaf)) > 0.9 * bound
+  shapes = jax.eval_shape(lambda k: PoseHead('reloc3r').init(k, tokens, GRID), jax.random.PRNGKey(0))
+  assert sum(x.size for x in jax.tree.leaves(shapes)) == 9_196_556
+  fresh = jax.jit(lambda k: PoseHead('reloc3rx').init(k, tokens, GRID))(jax.random.PRNGKey(0))
+  fresh = fresh['params']
+  for leaf, fan_in in ((fresh['fc_t']['kernel'], 1024), (fresh['proj']['bias'], 768),
+                       (fresh['res_conv_0']['res_conv1']['kernel'], 1024)):
+    bound = 1.0 / np.sqrt(fan_in)  # kaiming_uniform(a=√5) and torch's bias rule
+    assert 0.95 * bound < np.max(np.abs(leaf)) <= bound
   assert fresh['fc_rot']['kernel'].shape == (1024, 3)
 
 

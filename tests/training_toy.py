@@ -31,7 +31,7 @@ class FlowNet(nn.Module):
 
   @nn.compact
   def __call__(self, x, train: bool = False):
-    x = nn.Conv(4, (3, 3), name='conv')(x)
+    x = nn.Conv(4, (3, 3), use_bias=False, name='conv')(x)  # as ResNet: BN cancels a bias
     x = nn.BatchNorm(use_running_average=not train, momentum=0.9, name='bn')(x)
     return nn.Conv(2, (1, 1), name='out')(nn.relu(x))
 
@@ -174,7 +174,7 @@ def run(workdir: str, **overrides):
 if __name__ == '__main__':
   import json  # pylint: disable=g-import-not-at-top
   import logging  # pylint: disable=g-import-not-at-top
-  logging.basicConfig(level=logging.INFO)
+  logging.basicConfig(level=logging.INFO, force=True)
   kwargs = {}
   for arg in sys.argv[2:]:
     key, value = arg.split('=', 1)

@@ -34,6 +34,7 @@ from __future__ import annotations
 import argparse
 import concurrent.futures
 import dataclasses
+import functools
 import json
 import os
 import pathlib
@@ -42,6 +43,7 @@ from typing import Sequence
 
 import cv2
 import numpy as np
+import scipy.fft
 
 from endofast3r_jax.data import images
 from endofast3r_jax.data import scared
@@ -50,9 +52,13 @@ from endofast3r_jax.data.splits import SplitLine
 
 DEPTH_SCALE = 100.0  # uint16 depth PNG units per mm (0.01 mm steps, up to 655 mm)
 MAX_DEPTH = 150.0  # mm; farther surface is marked invalid (0) in the GT
+TABLE_STEP = 0.005  # mm between tabulated z samples of the tube
+CONVERGED = 2e-2  # mm of radial distance that counts as on the wall
+LIGHT_DISTANCE = 13.0  # mm at which a wall facing the light is exposed at 1.0
+MIN_STEP = 0.25  # mm, the fallback march's smallest step
 LIPSCHITZ = 1.4  # bound on |d(ρ − r)/ds| / |d| for the tube parameters below
 TEXEL = 0.1  # mm per texel along the tube
-TEXTURE_SHAPE = (768, 4096)  # (around, along); around spans 2π
+TEXTURE_AROUND = 768  # texels around the tube (the full 2π)
 EVAL_STRIDE = 5  # val/test lines take every 5th frame of their sequences
 METADATA = 'synthetic.json'
 VERSION = 1
@@ -60,50 +66,77 @@ VERSION = 1
 
 @dataclasses.dataclass(frozen=True)
 class Tube:
-  """The cavity: centre line c(z), radius r(z, θ) = R0 (1 + folds(z) + lobes(z, θ))."""
+  """The cavity: centre line c(z), radius r(z, θ) = R0 (1 + folds(z) + lobes(z, θ)).
+
+  folds(z) = −A ((1 + cos(2πz/P + φ)) / 2)² and lobes = Σ_{m=2,3} a_m cos(mθ + κ_m z + ψ_m).
+  The z-dependent terms are tabulated every ``TABLE_STEP`` mm, so one evaluation costs a
+  gather and a dozen element-wise operations.
+  """
   radius: float
-  centre_amp: np.ndarray  # [2, 2] (x/y, term) mm
-  centre_freq: np.ndarray  # [2, 2] rad/mm
-  centre_phase: np.ndarray  # [2, 2]
+  centre_amp: tuple[tuple[float, float], tuple[float, float]]  # (x/y, term), mm
+  centre_freq: tuple[tuple[float, float], tuple[float, float]]  # rad/mm
+  centre_phase: tuple[tuple[float, float], tuple[float, float]]
   fold_amp: float
   fold_period: float
   fold_phase: float
-  lobe_amp: np.ndarray  # [2] for cross-section harmonics m = 2, 3
-  lobe_twist: np.ndarray  # [2] rad/mm
-  lobe_phase: np.ndarray  # [2]
+  lobe_amp: tuple[float, float]  # cross-section harmonics m = 2, 3
+  lobe_twist: tuple[float, float]  # rad/mm
+  lobe_phase: tuple[float, float]
+  z_range: tuple[float, float] = (-400.0, 800.0)
 
   def centre(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    terms = [sum(self.centre_amp[a, k] * np.sin(self.centre_freq[a, k] * z + self.centre_phase[a, k])
-                 for k in range(2)) for a in range(2)]
-    return terms[0], terms[1]
+    a, f, p = (np.asarray(v) for v in (self.centre_amp, self.centre_freq, self.centre_phase))
+    z = np.asarray(z, np.float64)[..., None]
+    return tuple((a[i] * np.sin(f[i] * z + p[i])).sum(-1) for i in range(2))
 
-  def wall(self, z: np.ndarray, theta: np.ndarray) -> np.ndarray:
+  @functools.cached_property
+  def table(self) -> np.ndarray:
+    """[N, 7] float32 over z: cx, cy, folds, cos ψ2, sin ψ2, cos ψ3, sin ψ3."""
+    z = np.arange(self.z_range[0], self.z_range[1] + TABLE_STEP, TABLE_STEP)
+    cx, cy = self.centre(z)
     ridge = 0.5 + 0.5 * np.cos(2 * np.pi * z / self.fold_period + self.fold_phase)
-    folds = -self.fold_amp * ridge * ridge
-    lobes = sum(self.lobe_amp[i] * np.cos((i + 2) * theta + self.lobe_twist[i] * z
-                                          + self.lobe_phase[i]) for i in range(2))
-    return self.radius * (1.0 + folds + lobes)
+    psi = [np.asarray(self.lobe_twist)[i] * z + self.lobe_phase[i] for i in range(2)]
+    return np.stack([cx, cy, -self.fold_amp * ridge ** 2, np.cos(psi[0]), np.sin(psi[0]),
+                     np.cos(psi[1]), np.sin(psi[1])], -1).astype(np.float32)
 
-  def signed(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(ρ − r, θ) at points [..., 3]: negative inside the tube."""
-    cx, cy = self.centre(p[..., 2])
-    dx, dy = p[..., 0] - cx, p[..., 1] - cy
-    theta = np.arctan2(dy, dx)
-    return np.hypot(dx, dy) - self.wall(p[..., 2], theta), theta
+  def _rows(self, z: np.ndarray) -> np.ndarray:
+    # Nearest tabulated sample: at TABLE_STEP the interpolation error is far below CONVERGED.
+    i = np.rint((z - np.float32(self.z_range[0])) * np.float32(1 / TABLE_STEP)).astype(np.int32)
+    return self.table[np.clip(i, 0, len(self.table) - 1)]
+
+  def signed(self, p: np.ndarray) -> np.ndarray:
+    """ρ − r(z, θ) at points [..., 3]: negative inside the tube (a radial distance, mm)."""
+    row = self._rows(p[..., 2])
+    dx, dy = p[..., 0] - row[..., 0], p[..., 1] - row[..., 1]
+    rho = np.sqrt(dx * dx + dy * dy) + np.float32(1e-6)
+    c, s = dx / rho, dy / rho
+    cos2, sin2 = c * c - s * s, 2 * c * s
+    cos3, sin3 = c * (4 * c * c - 3), s * (3 - 4 * s * s)
+    lobes = (np.float32(self.lobe_amp[0]) * (cos2 * row[..., 3] - sin2 * row[..., 4])
+             + np.float32(self.lobe_amp[1]) * (cos3 * row[..., 5] - sin3 * row[..., 6]))
+    return rho - np.float32(self.radius) * (1 + row[..., 2] + lobes)
+
+  def angle(self, p: np.ndarray) -> np.ndarray:
+    """θ of points [..., 3] around the centre line."""
+    row = self._rows(p[..., 2])
+    return np.arctan2(p[..., 1] - row[..., 1], p[..., 0] - row[..., 0])
 
 
-def random_tube(rng: np.random.Generator) -> Tube:
+def random_tube(rng: np.random.Generator, length: float) -> Tube:
+  """A random tube long enough for a camera travelling ``length`` mm (and looking 300 mm on)."""
+  pair = lambda lo, hi: tuple(tuple(float(v) for v in row) for row in rng.uniform(lo, hi, (2, 2)))
   return Tube(
-      radius=rng.uniform(10.0, 14.0),
-      centre_amp=rng.uniform(3.0, 7.0, (2, 2)),
-      centre_freq=rng.uniform(0.008, 0.02, (2, 2)),
-      centre_phase=rng.uniform(0, 2 * np.pi, (2, 2)),
-      fold_amp=rng.uniform(0.12, 0.2),
-      fold_period=rng.uniform(14.0, 22.0),
-      fold_phase=rng.uniform(0, np.pi),
-      lobe_amp=rng.uniform(0.03, 0.07, 2),
-      lobe_twist=rng.uniform(-0.03, 0.03, 2),
-      lobe_phase=rng.uniform(0, 2 * np.pi, 2))
+      radius=float(rng.uniform(10.0, 14.0)),
+      centre_amp=pair(3.0, 7.0),
+      centre_freq=pair(0.008, 0.02),
+      centre_phase=pair(0, 2 * np.pi),
+      fold_amp=float(rng.uniform(0.12, 0.2)),
+      fold_period=float(rng.uniform(14.0, 22.0)),
+      fold_phase=float(rng.uniform(0, np.pi)),
+      lobe_amp=tuple(float(v) for v in rng.uniform(0.03, 0.07, 2)),
+      lobe_twist=tuple(float(v) for v in rng.uniform(-0.03, 0.03, 2)),
+      lobe_phase=tuple(float(v) for v in rng.uniform(0, 2 * np.pi, 2)),
+      z_range=(-400.0, float(length) + 400.0))
 
 
 # ---------------------------------------------------------------- texture
@@ -116,23 +149,27 @@ def _fractal(rng: np.random.Generator, shape: tuple[int, int], beta: float,
   f = np.sqrt(fx ** 2 + fy ** 2)
   amplitude = np.where((f > low_cut) & (f < high_cut), np.maximum(f, 1e-4) ** (-beta / 2), 0.0)
   spectrum = amplitude * (rng.standard_normal(f.shape) + 1j * rng.standard_normal(f.shape))
-  noise = np.fft.irfft2(spectrum, s=shape)
+  noise = scipy.fft.irfft2(spectrum.astype(np.complex64), s=shape, workers=1)
   return ((noise - noise.mean()) / (noise.std() + 1e-12)).astype(np.float32)
 
 
-def make_texture(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-  """(albedo [A, L, 3] linear RGB, wetness [A, L]) over (around, along) the tube."""
-  shape = TEXTURE_SHAPE
+def make_texture(rng: np.random.Generator, along: int) -> tuple[np.ndarray, np.ndarray]:
+  """(albedo [A, L, 3] linear RGB, wetness [A, L]) over (around, along) the tube.
+
+  Periodic both ways (FFT synthesis): no seam around the tube, and it repeats every
+  ``along × TEXEL`` mm down the tube.
+  """
+  shape = (TEXTURE_AROUND, along)
   base = _fractal(rng, shape, 2.2)
   detail = _fractal(rng, shape, 1.0, low_cut=0.05)
   cells = _fractal(rng, shape, 0.0, low_cut=0.02, high_cut=0.06)
   vessels = np.exp(-(_fractal(rng, shape, 2.0, high_cut=0.05) / 0.08) ** 2)
   capillaries = np.exp(-(_fractal(rng, shape, 1.5, low_cut=0.01, high_cut=0.15) / 0.1) ** 2)
-  fat = np.clip(_fractal(rng, shape, 3.0) - 1.0, 0.0, 1.0)
+  fat = 0.7 * np.clip(_fractal(rng, shape, 3.0) - 1.2, 0.0, 1.0)
   hue = rng.uniform(-0.04, 0.04, 3)
-  mucosa = np.array([0.62, 0.20, 0.16]) + hue
-  vessel = np.array([0.30, 0.04, 0.05])
-  fat_colour = np.array([0.75, 0.55, 0.25])
+  mucosa = np.array([0.70, 0.13, 0.09]) + hue
+  vessel = np.array([0.30, 0.02, 0.03])
+  fat_colour = np.array([0.75, 0.45, 0.15])
   shade = 1.0 + 0.18 * base + 0.08 * detail + 0.06 * cells
   albedo = mucosa * shade[..., None]
   albedo = albedo * (1 - 0.8 * vessels[..., None]) + vessel * 0.8 * vessels[..., None]
@@ -222,40 +259,71 @@ def camera_path(rng: np.random.Generator, tube: Tube, frames: int) -> np.ndarray
 # ---------------------------------------------------------------- rendering
 
 def _trace(tube: Tube, origin: np.ndarray, rays: np.ndarray, s: np.ndarray, sphere_steps: int,
-           newton_steps: int) -> np.ndarray:
-  """Sphere tracing from ``s`` (conservative: the step never crosses the wall while the
-  Lipschitz bound holds), then Newton steps on the radial distance along the ray."""
+           secant_steps: int) -> tuple[np.ndarray, np.ndarray]:
+  """Sphere tracing from ``s`` (conservative: a step never crosses the wall while the
+  Lipschitz bound holds), then secant steps on the radial distance along the ray.
+
+  Returns (s, residual ρ − r at s).
+  """
   step_scale = 1.0 / (LIPSCHITZ * np.linalg.norm(rays, axis=-1))
+  prev_s = prev_f = None
   for _ in range(sphere_steps):
-    f, _ = tube.signed(origin + s[:, None] * rays)
-    s = s - f * step_scale
-  h = 1e-2
-  for _ in range(newton_steps):
-    f, _ = tube.signed(origin + s[:, None] * rays)
-    f2, _ = tube.signed(origin + (s + h)[:, None] * rays)
-    slope = (f2 - f) / h
+    f = tube.signed(origin + s[:, None] * rays)
+    prev_s, prev_f, s = s, f, s - f * step_scale
+  f = tube.signed(origin + s[:, None] * rays)
+  for _ in range(secant_steps):
+    slope = (f - prev_f) / np.where(s == prev_s, np.float32(1e-6), s - prev_s)
     step = np.where(slope > 1e-3, -f / np.maximum(slope, 1e-3), -f * step_scale)
+    prev_s, prev_f = s, f
     s = s + np.clip(step, -10.0, 10.0)
-  return s
+    f = tube.signed(origin + s[:, None] * rays)
+  return s, f
 
 
 def cast(tube: Tube, origin: np.ndarray, rays: np.ndarray, height: int, width: int,
-         coarse: int = 4) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-  """First wall hit of the rays o + s·d of an image ([H·W, 3], s = depth when d_cam,z = 1).
+         coarse: int = 4) -> tuple[np.ndarray, np.ndarray]:
+  """First wall hit of the rays o + s·d of an image ([H·W, 3] float32, s = depth).
 
   Coarse to fine: every ``coarse``-th pixel is traced from the camera; each full-resolution
-  ray then starts from 0.9 × the smallest coarse hit around it and is traced a few more
-  steps. Returns (s [N], θ at the hit [N], converged [N] bool).
+  ray then starts from 0.9 × the smallest coarse hit around it. Rays that have not converged
+  get two more rounds. Returns (s [N], converged [N] bool).
   """
-  grid = rays.reshape(height, width, 3)[::coarse, ::coarse]
-  hc, wc = grid.shape[:2]
-  s = _trace(tube, origin, grid.reshape(-1, 3), np.zeros(hc * wc, rays.dtype), 40, 4)
-  s = np.clip(s, 0.0, 2 * MAX_DEPTH).reshape(hc, wc).astype(np.float32)
+  grid = np.ascontiguousarray(rays.reshape(height, width, 3)[::coarse, ::coarse]).reshape(-1, 3)
+  s, _ = _trace(tube, origin, grid, np.zeros(len(grid), np.float32), 40, 3)
+  s = np.clip(s, 0.0, 2 * MAX_DEPTH).reshape(-1, -(-width // coarse)).astype(np.float32)
   s = cv2.erode(s, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_REPLICATE)
-  start = cv2.resize(s, (width, height), interpolation=cv2.INTER_NEAREST).reshape(-1)
-  s = _trace(tube, origin, rays, 0.9 * start.astype(rays.dtype), 6, 3)
-  f, theta = tube.signed(origin + s[:, None] * rays)
-  return s, theta, (np.abs(f) < 2e-2) & (s > 0)
+  start = np.repeat(np.repeat(s, coarse, 0), coarse, 1)[:height, :width].reshape(-1)
+  s, f = _trace(tube, origin, rays, np.float32(0.9) * start, 5, 3)
+  bad = np.flatnonzero(np.abs(f) > CONVERGED)
+  if bad.size:
+    s[bad], f[bad] = _bracket(tube, origin, rays[bad], np.float32(0.5) * s[bad])
+  return s, (np.abs(f) < CONVERGED) & (s > 0)
+
+
+def _bracket(tube: Tube, origin: np.ndarray, rays: np.ndarray,
+             s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+  """Fallback for grazing rays: sphere steps of at least ``MIN_STEP`` until the wall is
+  crossed, then bisection. Returns (s, residual)."""
+  step_scale = 1.0 / (LIPSCHITZ * np.linalg.norm(rays, axis=-1))
+  lo, hi = s.copy(), s.copy()
+  f = tube.signed(origin + lo[:, None] * rays)
+  open_ = f < 0
+  for _ in range(int(2 * MAX_DEPTH / MIN_STEP)):
+    if not open_.any():
+      break
+    idx = np.flatnonzero(open_)
+    hi[idx] = lo[idx] + np.maximum(-f[idx] * step_scale[idx], MIN_STEP)
+    f_hi = tube.signed(origin + hi[idx, None] * rays[idx])
+    crossed = (f_hi >= 0) | (hi[idx] > 2 * MAX_DEPTH)
+    moved = idx[~crossed]
+    lo[moved], f[moved] = hi[moved], f_hi[~crossed]
+    open_[idx[crossed]] = False
+  for _ in range(12):
+    mid = 0.5 * (lo + hi)
+    inside = tube.signed(origin + mid[:, None] * rays) < 0
+    lo, hi = np.where(inside, mid, lo), np.where(inside, hi, mid)
+  s = 0.5 * (lo + hi)
+  return s, tube.signed(origin + s[:, None] * rays)
 
 
 def render(tube: Tube, albedo: list[np.ndarray], wetness: list[np.ndarray], pose: np.ndarray,
@@ -264,27 +332,30 @@ def render(tube: Tube, albedo: list[np.ndarray], wetness: list[np.ndarray], pose
   ys, xs = np.mgrid[0:height, 0:width].astype(np.float64)
   pixels = np.stack([xs, ys, np.ones_like(xs)], -1).reshape(-1, 3)
   rays_cam = pixels @ np.linalg.inv(k).T  # z = 1: the ray parameter is the depth
-  rays = rays_cam @ pose[:3, :3].T
-  origin = pose[:3, 3]
-  depth, theta, valid = cast(tube, origin, rays, height, width)
-  points = (origin + depth[:, None] * rays).reshape(height, width, 3)
-  view = rays / np.linalg.norm(rays, axis=-1, keepdims=True)
-  distance = depth * np.linalg.norm(rays_cam, axis=-1)
-  # Normals from screen-space derivatives of the hit points, facing the camera.
-  normal = np.cross(np.gradient(points, axis=1), np.gradient(points, axis=0)).reshape(-1, 3)
+  rays = (rays_cam @ pose[:3, :3].T).astype(np.float32)
+  origin = pose[:3, 3].astype(np.float32)
+  depth, valid = cast(tube, origin, rays, height, width)
+  points = origin + depth[:, None] * rays
+  # Surface normal: the gradient of the radial distance field, by forward differences.
+  h = np.float32(1e-2)
+  f0 = tube.signed(points)
+  normal = np.stack([tube.signed(points + h * e) - f0 for e in np.eye(3, dtype=np.float32)], -1)
   normal /= np.linalg.norm(normal, axis=-1, keepdims=True) + 1e-12
-  cos = np.abs((normal * view).sum(-1))
-  # Texture coordinates: around = θ on the full circle, along = z; footprint picks the mip.
-  around = ((theta / (2 * np.pi)) % 1.0) * TEXTURE_SHAPE[0]
-  along = points[..., 2].reshape(-1) / TEXEL
+  view = rays / np.linalg.norm(rays, axis=-1, keepdims=True)
+  cos = np.clip((normal * view).sum(-1), 0.0, 1.0)  # the field grows outwards
+  distance = depth * np.linalg.norm(rays_cam, axis=-1).astype(np.float32)
+  # Texture coordinates: around = θ on the full circle, along = z; the footprint picks the mip.
+  around = ((tube.angle(points) / (2 * np.pi)) % 1.0) * albedo[0].shape[0]
+  along = points[:, 2] / TEXEL
   footprint = distance / (k[0, 0] * np.maximum(cos, 0.25)) / TEXEL
   lod = np.clip(np.log2(np.maximum(footprint, 1.0)), 0, len(albedo) - 1)
   shape = (height, width)
-  colour = _sample(albedo, around.reshape(shape), along.reshape(shape), lod.reshape(shape))
-  wet = _sample(wetness, around.reshape(shape), along.reshape(shape), lod.reshape(shape))
+  around, along, lod = around.reshape(shape), along.reshape(shape), lod.reshape(shape)
+  colour = _sample(albedo, around, along, lod)
+  wet = _sample(wetness, around, along, lod)
   cos, distance = cos.reshape(shape), distance.reshape(shape)
-  falloff = (14.0 / np.maximum(distance, 1.0)) ** 2
-  specular = 0.6 * wet * cos ** 60
+  falloff = (LIGHT_DISTANCE / np.maximum(distance, 1.0)) ** 2
+  specular = 0.5 * wet * cos ** 40
   radiance = (colour * (0.03 + 0.97 * cos)[..., None] + specular[..., None]) * falloff[..., None]
   rgb = np.clip(radiance, 0.0, 1.0) ** (1 / 2.2)
   depth = depth.reshape(shape)
@@ -312,8 +383,11 @@ def poses_path(root: str | os.PathLike[str], folder: str) -> pathlib.Path:
 def _render_sequence(out: str, index: int, frames: int, seed: int, height: int,
                      width: int) -> None:
   rng = np.random.default_rng([seed, index])
-  tube = random_tube(rng)
-  albedo, wetness = make_texture(rng)
+  travel = frames * 1.0 + 20.0  # mm, more than the path below covers
+  tube = random_tube(rng, length=travel)
+  # Texture long enough for the path and the farthest rendered depth, a power of two.
+  along = 1 << int(np.ceil(np.log2((travel + 2 * MAX_DEPTH) / TEXEL)))
+  albedo, wetness = make_texture(rng, along)
   albedo_mips, wet_mips = _pyramid(albedo, 5), _pyramid(wetness, 5)
   poses = camera_path(rng, tube, frames)
   k, _ = scared.intrinsics(height, width)

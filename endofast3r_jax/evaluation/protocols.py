@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import pathlib
 import time
 from typing import Any, Callable, Iterable, Iterator
 
@@ -250,3 +251,137 @@ def scared_pose(predictor: Predictor, config, sequence: int, *, export_dir: str 
   log(f'pose: sequence {sequence}, {count} pairs in {time.perf_counter() - start:.1f} s')
   return score_trajectory(pred, gt, snippet_length=config.eval.snippet_length,
                           export_dir=export_dir, name=f'{config.data.dataset}_sq{sequence}')
+
+
+# ------------------------------------------------------------------------------------ Hamlyn
+HAMLYN_CROP_COLUMNS = (180, 590)  # sequences > 13 (EndoDAC's PIL box (180, 0, 590, 288))
+
+
+def hamlyn_samples(root: str) -> list[tuple[str, pathlib.Path, pathlib.Path]]:
+  """(sequence folder, left image, left GT) of every valid Hamlyn frame, EndoDAC's order.
+
+  Every ``rectifiedXX`` folder under ``root`` sorted by name; within it every
+  ``image01/*.jpg`` sorted by name whose ``image02/<stem>.jpg``, ``depth01/<stem>.png`` and
+  ``depth02/<stem>.png`` all exist (``datasets.md`` §1.5).
+  """
+  root_path = pathlib.Path(root)
+  if not root_path.is_dir():
+    raise FileNotFoundError(f'Hamlyn root {root} is not a folder')
+  samples = []
+  for seq in sorted(p for p in root_path.iterdir() if (p / 'image01').is_dir()):
+    for image in sorted((seq / 'image01').glob('*.jpg')):
+      stem = image.stem
+      if ((seq / 'image02' / f'{stem}.jpg').is_file() and (seq / 'depth01' / f'{stem}.png').is_file()
+          and (seq / 'depth02' / f'{stem}.png').is_file()):
+        samples.append((seq.name, image, seq / 'depth01' / f'{stem}.png'))
+  if not samples:
+    raise FileNotFoundError(f'{root}: no rectifiedXX/image01/*.jpg with depth01 ground truth')
+  return samples
+
+
+def load_hamlyn_sample(sequence: str, image_path: pathlib.Path, depth_path: pathlib.Path,
+                       height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+  """(image [height, width, 3] in [0, 1], GT depth [h, w] mm) with the EndoDAC crop and resize.
+
+  Sequences numbered above 13 are cropped to columns 180:590; the image is resized with PIL
+  LANCZOS (aspect not kept), the GT stays at its (cropped) native size.
+  """
+  from PIL import Image
+  import cv2
+  image = Image.open(image_path).convert('RGB')
+  depth = cv2.imread(str(depth_path), cv2.IMREAD_UNCHANGED)
+  if depth is None or depth.ndim != 2:
+    raise ValueError(f'{depth_path}: cannot read a single-channel 16-bit depth PNG')
+  try:
+    number = int(sequence[-2:])
+  except ValueError:
+    raise ValueError(f'{image_path}: sequence folder {sequence!r} does not end in two digits') from None
+  if number > 13:
+    left, right = HAMLYN_CROP_COLUMNS
+    image = image.crop((left, 0, right, image.height))
+    depth = depth[:, left:right]
+  image = image.resize((width, height), Image.LANCZOS)
+  return np.asarray(image, np.float32) / 255.0, depth.astype(np.float32)
+
+
+def hamlyn_depth(predictor: Predictor, config, *, export_dir: str | None = None,
+                 log: Callable[[str], None] = print) -> dict[str, float]:
+  """Hamlyn zero-shot depth: all valid frames, frame-weighted mean (``datasets.md`` §1.6)."""
+  samples = hamlyn_samples(config.data.root)
+  log(f'depth: {len(samples)} Hamlyn frames under {config.data.root}')
+
+  def load(i):
+    return load_hamlyn_sample(*samples[i], config.data.height, config.data.width)
+
+  return evaluate_depth_stream(predictor, _prefetched(load, len(samples), config.data.num_workers),
+                               batch_size=config.eval.batch_size, min_depth=config.eval.min_depth,
+                               max_depth=config.eval.max_depth, export_dir=export_dir, log=log)
+
+
+# ------------------------------------------------------------------------------------ StereoMIS
+def stereomis_gt_relative(groundtruth_txt: str, first: int, last: int) -> np.ndarray:
+  """GT relative poses ``G_n = C_n^-1 C_n+1`` (mm) for n = first .. last-1 (1-based frames).
+
+  ``groundtruth.txt`` line n is the camera-to-world pose of frame n, translations in metres.
+  """
+  _, c2w = exports.read_tum(groundtruth_txt)
+  if last > len(c2w):
+    raise ValueError(f'{groundtruth_txt}: {len(c2w)} poses, but frame {last} was asked for')
+  c2w = c2w.copy()
+  c2w[:, :3, 3] *= 1000.0
+  c = c2w[first - 1:last]
+  return np.linalg.inv(c[:-1]) @ c[1:]
+
+
+def stereomis_frames(sequence_dir: pathlib.Path, first: int, last: int, height: int,
+                     width: int) -> Iterator[np.ndarray]:
+  """Left frames ``first .. last`` (1-based), from ``video_frames/NNNNNNl.png`` when extracted,
+  else decoded from the stacked-stereo ``*.mp4`` (left = top half)."""
+  import cv2
+  from endofast3r_jax.data import images
+  extracted = sequence_dir / 'video_frames'
+  if extracted.is_dir():
+    for n in range(first, last + 1):
+      yield images.resize(images.read_rgb(extracted / f'{n:06d}l.png'), height, width)
+    return
+  videos = sorted(sequence_dir.glob('*.mp4'))
+  if not videos:
+    raise FileNotFoundError(f'{sequence_dir}: neither video_frames/ nor an .mp4 video')
+  capture = cv2.VideoCapture(str(videos[0]))
+  try:
+    for n in range(1, last + 1):
+      ok = capture.grab() if n < first else False
+      if n >= first:
+        ok, bgr = capture.read()
+        if ok:
+          left = bgr[:bgr.shape[0] // 2]
+          yield images.resize(cv2.cvtColor(left, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0,
+                              height, width)
+      if not ok:
+        raise ValueError(f'{videos[0]}: ends before frame {n}')
+  finally:
+    capture.release()
+
+
+def stereomis_pose(predictor: Predictor, config, *, export_dir: str | None = None,
+                   log: Callable[[str], None] = print) -> dict[str, Any]:
+  """StereoMIS Table 3: snippet ATE of (frame n, frame n+1) pairs, plus the Sim(3) ATE-RMSE."""
+  cfg = config.data.stereomis
+  sequence_dir = pathlib.Path(config.data.root) / cfg.sequence
+  gt = stereomis_gt_relative(str(sequence_dir / 'groundtruth.txt'), cfg.first_frame, cfg.last_frame)
+  frames = stereomis_frames(sequence_dir, cfg.first_frame, cfg.last_frame, config.data.height,
+                            config.data.width)
+
+  def pairs():
+    prev = next(frames)
+    for frame in frames:
+      yield prev, frame
+      prev = frame
+
+  start = time.perf_counter()
+  pred = predict_relative_poses(predictor, pairs(), batch_size=config.eval.batch_size)
+  log(f'pose: StereoMIS {cfg.sequence} frames {cfg.first_frame}-{cfg.last_frame}, '
+      f'{len(pred)} pairs in {time.perf_counter() - start:.1f} s')
+  res = score_trajectory(pred, gt, snippet_length=config.eval.snippet_length,
+                         export_dir=export_dir, name=f'stereomis_{cfg.sequence}')
+  return {'sequence': cfg.sequence, **res}

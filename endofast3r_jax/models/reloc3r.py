@@ -237,8 +237,10 @@ def pose_model_from_config(pose_cfg: Any, dtype: jnp.dtype = jnp.float32,
       enc_width=enc_width, enc_depth=pose_cfg.enc_depth, enc_heads=pose_cfg.enc_heads,
       dec_width=dec_width, dec_depth=pose_cfg.dec_depth, dec_heads=pose_cfg.dec_heads,
       mlp_ratio=pose_cfg.mlp_ratio, head=pose_cfg.head, head_width=pose_cfg.head_width,
-      enc_adapters=tuple(adapters.block_specs(pose_cfg.adapter_encoder, enc_width, 3 * enc_width)),
-      dec_adapters=tuple(adapters.block_specs(pose_cfg.adapter_decoder, dec_width, 3 * dec_width)),
+      enc_adapters=adapters.block_specs(pose_cfg.adapter_encoder, enc_width, 3 * enc_width,
+                                        num_blocks=pose_cfg.enc_depth),
+      dec_adapters=adapters.block_specs(pose_cfg.adapter_decoder, dec_width, 3 * dec_width,
+                                        num_blocks=pose_cfg.dec_depth),
       remat=remat, dtype=dtype)
 
 

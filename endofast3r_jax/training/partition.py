@@ -41,8 +41,8 @@ def flatten_patterns(patterns: Patterns) -> tuple[str, ...]:
   """One pattern, a sequence of them, or ``config.trainable`` (a mapping of group -> patterns)."""
   if isinstance(patterns, str):
     return (patterns,)
-  if isinstance(patterns, Mapping):
-    return tuple(p for group in patterns.values() for p in flatten_patterns(group))
+  if isinstance(patterns, Mapping) or hasattr(patterns, 'items'):  # incl. ml_collections
+    return tuple(p for _, group in patterns.items() for p in flatten_patterns(group))
   return tuple(patterns)
 
 

@@ -46,21 +46,22 @@ def _apply_renames(sd: Mapping[str, np.ndarray], source: str | Path) -> dict[str
   return out
 
 
-def _flax_path(key: str, value: np.ndarray) -> tuple[str, np.ndarray]:
+def flax_name(key: str, ndim: int) -> str:
+  """The Flax path of a (renamed) torch key whose tensor has ``ndim`` dimensions."""
   module, _, leaf = key.rpartition('.')
   for prefix in _HEAD_PREFIXES:
-    if module.startswith(prefix) or module == prefix[:-1]:
+    if module.startswith(prefix):
       module = 'head' + module[len(prefix) - 1:]
   module = _LIST_INDEX.sub(r'\1_\2', module).replace('.', '/')
-  if leaf == 'bias':
-    return f'{module}/bias', value
-  if leaf != 'weight':
-    return f'{module}/{leaf}', value
-  if value.ndim == 4:
-    return f'{module}/kernel', common.conv(value)
-  if value.ndim == 2:
-    return f'{module}/kernel', common.linear(value)
-  return f'{module}/scale', value  # LayerNorm
+  if leaf == 'weight':
+    leaf = 'kernel' if ndim in (2, 4) else 'scale'  # Linear / Conv, else LayerNorm
+  return f'{module}/{leaf}'
+
+
+def _to_flax_layout(value: np.ndarray, path: str) -> np.ndarray:
+  if not path.endswith('/kernel'):
+    return value
+  return common.conv(value) if value.ndim == 4 else common.linear(value)
 
 
 def convert_reloc3r_state_dict(sd: Mapping[str, np.ndarray],
@@ -68,8 +69,9 @@ def convert_reloc3r_state_dict(sd: Mapping[str, np.ndarray],
   """Flat torch Reloc3r state dict → flat Flax ``{'enc_blocks_0/attn/qkv/kernel': array}``."""
   converted = {}
   for key, value in _apply_renames(sd, source).items():
-    path, array = _flax_path(key, np.asarray(value))
-    converted[path] = array
+    value = np.asarray(value)
+    path = flax_name(key, value.ndim)
+    converted[path] = _to_flax_layout(value, path)
   return converted
 
 
@@ -93,24 +95,36 @@ def load_reloc3r(path: str | Path, head: str = 'reloc3r', *, strict: bool = True
                  **overrides: Any) -> tuple[Reloc3r, dict[str, Any]]:
   """Build Reloc3r (or Reloc3rX with ``head='reloc3rx'``) and fill it from a checkpoint file.
 
-  ``overrides`` are :class:`Reloc3r` fields (``dtype``, ``remat``, adapters, sizes). Missing,
-  unexpected and mis-shaped keys raise :class:`CheckpointError` naming them; with
-  ``strict=False`` unexpected keys (e.g. a DUSt3R file's ``downstream_head*``) are logged and
-  dropped instead. Fresh leaves (the reloc3rx head, adapters) are initialised from ``seed``.
+  ``path`` is ``Reloc3r-{224,512}.pth`` (plain or under ``'model'``) or HF ``model.safetensors``;
+  ``overrides`` are :class:`Reloc3r` fields (``dtype``, ``remat``, adapters, sizes).
   """
   if head not in HEADS:
     raise ValueError(f'unknown Reloc3r head {head!r}; expected one of {HEADS}')
   model = Reloc3r(head=head, **overrides)
-  converted = convert_reloc3r_state_dict(common.read_state_dict(path), path)
+  variables = reloc3r_variables_from_state_dict(model, common.read_state_dict(path), path,
+                                                strict=strict, seed=seed)
+  return model, variables
+
+
+def reloc3r_variables_from_state_dict(model: Reloc3r, sd: Mapping[str, np.ndarray],
+                                      source: str | Path = '<state dict>', *, strict: bool = True,
+                                      seed: int = 0) -> dict[str, Any]:
+  """``{'params': ...}`` for ``model`` from a flat torch Reloc3r state dict.
+
+  Missing, unexpected and mis-shaped keys raise :class:`CheckpointError` naming them; with
+  ``strict=False`` unexpected keys (e.g. a DUSt3R file's ``downstream_head*``) are logged and
+  dropped instead. Fresh leaves (the reloc3rx head, adapters) are initialised from ``seed``.
+  """
+  converted = convert_reloc3r_state_dict(sd, source)
 
   def fresh(k: str) -> bool:
-    return '/adapter/' in k or (head == 'reloc3rx' and k.startswith('head/'))
+    return '/adapter/' in k or (model.head == 'reloc3rx' and k.startswith('head/'))
 
-  if head == 'reloc3rx':
+  if model.head == 'reloc3rx':
     dropped = [k for k in converted if k.startswith('head/')]
     if dropped:
       logging.info('%s: reloc3rx discards the checkpoint pose head (%d arrays) and keeps a fresh '
-                   'one, as Endo-FASt3r does', path, len(dropped))
+                   'one, as Endo-FASt3r does', source, len(dropped))
     converted = {k: v for k, v in converted.items() if not k.startswith('head/')}
 
   dummy = jax.ShapeDtypeStruct((1, model.patch_size, model.patch_size, 3), jnp.float32)
@@ -119,14 +133,14 @@ def load_reloc3r(path: str | Path, head: str = 'reloc3r', *, strict: bool = True
   if not strict:
     unexpected = sorted(k for k in converted if k not in flat_shapes)
     if unexpected:
-      logging.warning('%s: ignoring %d unexpected keys: %s', path, len(unexpected),
+      logging.warning('%s: ignoring %d unexpected keys: %s', source, len(unexpected),
                       ', '.join(unexpected))
       converted = {k: v for k, v in converted.items() if k in flat_shapes}
 
-  fresh_leaves = _fresh_params(model, jax.random.PRNGKey(seed), fresh) if any(
-      fresh(k) for k in flat_shapes) else {}
+  fresh_leaves = (_fresh_params(model, jax.random.PRNGKey(seed), fresh)
+                  if any(fresh(k) for k in flat_shapes) else {})
   template = {k: fresh_leaves[k] if k in fresh_leaves else _placeholder(v)
               for k, v in flat_shapes.items()}
-  params = common.fill_params(traverse_util.unflatten_dict(template, sep='/'), converted, path,
+  params = common.fill_params(traverse_util.unflatten_dict(template, sep='/'), converted, source,
                               allow_missing=fresh_leaves.keys())
-  return model, {'params': jax.tree.map(jnp.asarray, params)}
+  return {'params': jax.tree.map(jnp.asarray, params)}

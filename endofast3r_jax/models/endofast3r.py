@@ -1,0 +1,168 @@
+"""Endo-FASt3r: the four networks of one training step under one parameter tree.
+
+``{'depth', 'pose', 'optical_flow', 'appearance_flow'}``:
+- ``depth``: Depth Anything V2 with DoMoRA adapters and the multi-scale sigmoid head;
+- ``pose``: Reloc3rX, fed with the Reloc3r preprocessing of the [0, 1] frames;
+- ``optical_flow``: AF-SfMLearner's position net (ResNet-18 pair encoder + PositionDecoder);
+- ``appearance_flow``: AF-SfMLearner's transform net (ResNet-18 pair encoder + TransformDecoder).
+
+Each network is reached through its own method, so the objective (``objective.py``) applies
+them one at a time with the train/eval mode and gradient flow the reference gives each phase.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+
+from flax import traverse_util
+
+from endofast3r_jax.models import depth_anything, reloc3r
+from endofast3r_jax.models.flow import FlowNet, flow_net_from_config
+from endofast3r_jax.weights import af_sfmlearner, common
+from endofast3r_jax.weights import depth_anything as da_weights
+from endofast3r_jax.weights import reloc3r as reloc3r_weights
+
+log = logging.getLogger(__name__)
+
+NETWORKS = ('depth', 'pose', 'optical_flow', 'appearance_flow')
+
+
+class EndoFASt3r(nn.Module):
+  """Depth, pose, optical-flow and appearance-flow networks (see the module docstring).
+
+  ``depth(images, train)`` must return 4 disparities (scale s: [B, H/2^s, W/2^s, 1] in (0, 1));
+  ``pose(view1, view2, train)`` a dict with 'pose' [B, 4, 4] mapping view-2 camera points into
+  view 1; ``pose_preprocess`` maps [0, 1] frames to the pose network's input;
+  ``min_depth``/``max_depth`` are ``disp_to_depth``'s range.
+  """
+  depth: nn.Module
+  pose: nn.Module
+  optical_flow: FlowNet
+  appearance_flow: FlowNet
+  pose_preprocess: Any = None
+  min_depth: float = 0.1
+  max_depth: float = 150.0
+
+  def disparities(self, images01: jnp.ndarray, train: bool = False) -> tuple[jnp.ndarray, ...]:
+    """Target frame [B, H, W, 3] in [0, 1] -> 4 sigmoid disparities, finest first."""
+    return tuple(self.depth(images01, train=train))
+
+  def relative_pose(self, view1_01: jnp.ndarray, view2_01: jnp.ndarray,
+                    train: bool = False) -> jnp.ndarray:
+    """[B, 4, 4] transform from view-2 camera coordinates into view-1 camera coordinates."""
+    prep = self.pose_preprocess or (lambda x: 2.0 * x - 1.0)
+    return self.pose(prep(view1_01), prep(view2_01), train=train)['pose']
+
+  def flow(self, source: jnp.ndarray, target: jnp.ndarray,
+           train: bool = False) -> tuple[jnp.ndarray, ...]:
+    """Optical flow (dy, dx) that samples ``source`` onto ``target``, 4 scales."""
+    return self.optical_flow(source, target, train=train)
+
+  def appearance(self, registration: jnp.ndarray, target: jnp.ndarray,
+                 train: bool = False) -> tuple[jnp.ndarray, ...]:
+    """Additive appearance flow (tanh) from (registered source, target), 4 scales."""
+    return self.appearance_flow(registration, target, train=train)
+
+  def __call__(self, frames: jnp.ndarray, train: bool = False) -> dict[str, Any]:
+    """All four networks on frames [B, F, H, W, 3] (frame 0 the target, 1 a source): used to
+    initialise the variables and as a smoke test."""
+    target, source = frames[:, 0], frames[:, 1]
+    return {
+        'disp': self.disparities(target, train),
+        'pose': self.relative_pose(source, target, train),
+        'flow': self.flow(source, target, train),
+        'transform': self.appearance(source, target, train),
+    }
+
+
+def build_model(config: ml_collections.ConfigDict) -> EndoFASt3r:
+  """The full model of a run config (``config.model``, ``config.precision``)."""
+  dtype = jnp.dtype(config.precision.backbone_dtype)
+  remat = bool(config.precision.remat)
+  pose_cfg = config.model.pose
+  width = int(pose_cfg.image_width)
+  return EndoFASt3r(
+      depth=depth_anything.depth_model_from_config(config.model.depth, dtype=dtype, remat=remat),
+      pose=reloc3r.pose_model_from_config(pose_cfg, dtype=dtype, remat=remat),
+      optical_flow=flow_net_from_config(config.model.flow, 'optical_flow'),
+      appearance_flow=flow_net_from_config(config.model.flow, 'appearance_flow'),
+      pose_preprocess=functools.partial(reloc3r.preprocess_for_reloc3r, target_width=width),
+      min_depth=float(config.model.depth.min_depth),
+      max_depth=float(config.model.depth.max_depth),
+  )
+
+
+def init_variables(model: EndoFASt3r, rng: jax.Array,
+                   config: ml_collections.ConfigDict) -> dict[str, dict]:
+  """Random variables ``{'params': {4 networks}, 'batch_stats': {flow nets}}`` (jit-compiled)."""
+  shape = (1, 2, int(config.data.height), int(config.data.width), 3)
+  frames = jnp.zeros(shape, jnp.float32)
+  variables = jax.jit(lambda key: model.init(key, frames))(rng)
+  return {'params': dict(variables['params']), 'batch_stats': dict(variables.get('batch_stats', {}))}
+
+
+def _replace(variables: dict, network: str, loaded: dict) -> dict:
+  out = {'params': dict(variables['params']), 'batch_stats': dict(variables['batch_stats'])}
+  out['params'][network] = loaded['params']
+  if loaded.get('batch_stats'):
+    out['batch_stats'][network] = loaded['batch_stats']
+  return out
+
+
+def load_pretrained(variables: dict, model_config: ml_collections.ConfigDict) -> dict:
+  """Fill ``variables`` from the checkpoint paths of ``config.model``.
+
+  Empty paths keep the random initialisation with a loud warning, as a run without its
+  pretrained weights is not an Endo-FASt3r run.
+  """
+  depth_path = model_config.depth.checkpoint
+  if depth_path:
+    variables = _replace(variables, 'depth', {'params': _load_depth(
+        variables['params']['depth'], depth_path)})
+  else:
+    log.warning('model.depth.checkpoint is empty: the depth network starts from RANDOM weights')
+  pose_path = model_config.pose.checkpoint
+  if pose_path:
+    variables = _replace(variables, 'pose', _load_pose(model_config.pose, pose_path))
+  else:
+    log.warning('model.pose.checkpoint is empty: the pose network starts from RANDOM weights')
+  flow_cfg = model_config.flow
+  for network, prefix in (('optical_flow', 'position'), ('appearance_flow', 'transform')):
+    encoder_path = flow_cfg[f'{prefix}_encoder_checkpoint']
+    decoder_path = flow_cfg[f'{prefix}_checkpoint']
+    if encoder_path and decoder_path:
+      template = {'params': variables['params'][network],
+                  'batch_stats': variables['batch_stats'][network]}
+      template = jax.tree_util.tree_map(np.asarray, template)
+      variables = _replace(variables, network, af_sfmlearner.fill_flow_net(
+          template, encoder_path, decoder_path, network))
+    elif encoder_path or decoder_path:
+      raise ValueError(f'model.flow: give both {prefix}_encoder_checkpoint and '
+                       f'{prefix}_checkpoint, or neither (got {encoder_path!r}, {decoder_path!r})')
+    else:
+      log.warning('model.flow.%s_encoder_checkpoint / %s_checkpoint are empty: the %s network '
+                  'starts from RANDOM weights', prefix, prefix, network)
+  return variables
+
+
+def _load_depth(template: dict, path: str) -> dict:
+  """Depth Anything V2 weights into the depth params; adapter leaves keep their init."""
+  flat = traverse_util.flatten_dict(template, sep='/')
+  fresh = [k for k in flat if '/adapter/' in k]
+  return da_weights.fill_depth_params(jax.tree_util.tree_map(np.asarray, template),
+                                      common.read_state_dict(path), path, allow_missing=fresh)
+
+
+def _load_pose(pose_cfg: ml_collections.ConfigDict, path: str) -> dict:
+  """Reloc3r-512 weights into Reloc3rX (fresh axis-angle head and adapters, as the reference)."""
+  model = reloc3r.pose_model_from_config(pose_cfg)
+  return reloc3r_weights.reloc3r_variables_from_state_dict(model, common.read_state_dict(path),
+                                                           path)

@@ -1,0 +1,109 @@
+"""Parameter counts of the four networks under the trainable partition (``train.py --summary``).
+
+``parameter_summary(params, patterns)`` takes the full tree ``{'depth', 'pose', 'optical_flow',
+'appearance_flow'}`` (arrays or the ``jax.ShapeDtypeStruct``s of ``jax.eval_shape``, so no
+compute is needed) and returns a printable table plus a JSON-able dict:
+
+- ``{module}_total``, ``{module}_trainable``, ``{module}_adapter`` (leaves under ``adapter/``)
+  for each top-level module, and ``total``, ``trainable``, ``adapter`` over all of them;
+- ``depth_total_reference`` / ``depth_trainable_reference``: the depth counts plus the
+  checkpoint's unused DPT unit (:func:`unused_checkpoint_params`), the way the paper's Table 1
+  counts (2.93 M trainable, 11.7 %);
+- ``unmatched_patterns``: trainable patterns that select nothing (usually a config typo).
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Mapping
+from typing import Any
+
+import jax
+
+from endofast3r_jax.adapters import ADAPTER
+from endofast3r_jax.training import partition
+
+MODULES = ('depth', 'pose', 'optical_flow', 'appearance_flow')
+
+
+def unused_checkpoint_params(depth_params: Mapping[str, Any]) -> int:
+  """Size of the DPT checkpoint's refinenet4 ``resConfUnit1`` that this model does not create.
+
+  The deepest fusion block gets a single input, so its first residual unit never runs (HF and
+  the original). The checkpoint still holds it and the reference optimizer holds it as trainable
+  (the neck is never frozen), so the paper's count includes it. It has the shapes of the same
+  block's second unit (``neck/fusion_0/residual_2``); 0 when the tree has no such block.
+  """
+  fusion = depth_params.get('neck', {}).get('fusion_0', {})
+  if 'residual_2' not in fusion or 'residual_1' in fusion:
+    return 0
+  return partition.count(fusion['residual_2'])
+
+
+def _group(name: str) -> str:
+  """Block stacks collapse into one row: enc_blocks_7 -> enc_blocks_*."""
+  return re.sub(r'_\d+$', '_*', name)
+
+
+def _counts(tree: Any, patterns: partition.Patterns, prefix: str) -> tuple[int, int, int]:
+  wrapped = {prefix: tree}
+  mask = partition.trainable_mask(wrapped, patterns)
+  flat, _ = jax.tree_util.tree_flatten_with_path(wrapped)
+  total = trainable = adapter = 0
+  for (path, leaf), is_trainable in zip(flat, jax.tree_util.tree_leaves(mask)):
+    n = partition.count(leaf)
+    total += n
+    trainable += n if is_trainable else 0
+    adapter += n if ADAPTER in partition.path_str(path).split('/') else 0
+  return total, trainable, adapter
+
+
+def parameter_summary(params: Mapping[str, Any],
+                      patterns: partition.Patterns) -> tuple[str, dict[str, Any]]:
+  """(table, counts) for the params tree under the trainable ``patterns`` (``config.trainable``)."""
+  modules = [m for m in MODULES if m in params] + sorted(m for m in params if m not in MODULES)
+  stats: dict[str, Any] = {}
+  rows = []
+  for module in modules:
+    total, trainable, adapter = _counts(params[module], patterns, module)
+    stats.update({f'{module}_total': total, f'{module}_trainable': trainable,
+                  f'{module}_adapter': adapter})
+    rows.append((module, total, trainable, adapter))
+    children: dict[str, list[tuple[int, int, int]]] = {}
+    if isinstance(params[module], Mapping):
+      for child, sub in params[module].items():
+        children.setdefault(_group(child), []).append(
+            _counts({child: sub}, patterns, module))
+    for group, parts in children.items():
+      rows.append(('  ' + group, *(sum(p[i] for p in parts) for i in range(3))))
+  for key in ('total', 'trainable', 'adapter'):
+    stats[key] = sum(stats[f'{m}_{key}'] for m in modules)
+  rows.append(('all', stats['total'], stats['trainable'], stats['adapter']))
+
+  notes = []
+  if 'depth' in params:
+    unused = unused_checkpoint_params(params['depth'])
+    stats['depth_total_reference'] = stats['depth_total'] + unused
+    stats['depth_trainable_reference'] = stats['depth_trainable'] + unused
+    if unused:
+      ref_total, ref_trainable = stats['depth_total_reference'], stats['depth_trainable_reference']
+      notes.append(f'depth as the reference counts it: {ref_trainable:,} trainable of '
+                   f'{ref_total:,} ({100 * ref_trainable / ref_total:.1f} %), incl. {unused:,} in '
+                   'the checkpoint\'s refinenet4 resConfUnit1, which no forward pass uses and '
+                   'this model does not create')
+  stats['unmatched_patterns'] = list(partition.unmatched_patterns(params, patterns))
+  if stats['unmatched_patterns']:
+    notes.append(f'patterns matching no parameter: {stats["unmatched_patterns"]}')
+  return _table(rows, notes), stats
+
+
+def _table(rows: list[tuple[str, int, int, int]], notes: list[str]) -> str:
+  header = ('module', 'total', 'trainable', 'adapter', 'trainable %')
+  lines = [(name, f'{t:,}', f'{tr:,}', f'{ad:,}', f'{100 * tr / t:.1f}' if t else '-')
+           for name, t, tr, ad in rows]
+  widths = [max(len(r[i]) for r in [header, *lines]) for i in range(len(header))]
+  fmt = lambda r: '  '.join([r[0].ljust(widths[0])] + [c.rjust(w) for c, w in
+                                                        zip(r[1:], widths[1:])])
+  rule = '-' * len(fmt(header))
+  return '\n'.join([fmt(header), rule, *(fmt(r) for r in lines[:-1]), rule, fmt(lines[-1]),
+                    *notes])

@@ -1,0 +1,88 @@
+"""Dataset protocols on tiny fixture layouts with stand-in predictors (no networks)."""
+
+import cv2
+import ml_collections
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from endofast3r_jax.evaluation import exports
+from endofast3r_jax.evaluation import protocols
+from endofast3r_jax.evaluation.protocols import Predictor
+
+
+def _config(root, **data):
+  return ml_collections.ConfigDict({
+      'data': {'root': str(root), 'height': 16, 'width': 20, 'num_workers': 2, **data},
+      'eval': {'batch_size': 3, 'min_depth': 1e-3, 'max_depth': 150.0, 'snippet_length': 5},
+  })
+
+
+def _constant_depth(images):
+  return np.full(images.shape[:3], 0.02, np.float32)
+
+
+def test_hamlyn_enumeration_crop_and_metrics(tmp_path, rng):
+  expected = []
+  for seq, (h, w) in (('rectified01', (24, 32)), ('rectified14', (28, 720))):
+    for d in ('image01', 'image02', 'depth01', 'depth02'):
+      (tmp_path / seq / d).mkdir(parents=True)
+    for i in range(3):
+      stem = f'{i:010d}'
+      gt = rng.integers(0, 140, (h, w)).astype(np.uint16)
+      image = rng.integers(0, 255, (h, w, 3)).astype(np.uint8)
+      cv2.imwrite(str(tmp_path / seq / 'image01' / f'{stem}.jpg'), image)
+      cv2.imwrite(str(tmp_path / seq / 'depth01' / f'{stem}.png'), gt)
+      if i == 2:
+        continue  # no right-view files: not a valid EndoDAC frame
+      cv2.imwrite(str(tmp_path / seq / 'image02' / f'{stem}.jpg'), image)
+      cv2.imwrite(str(tmp_path / seq / 'depth02' / f'{stem}.png'), gt)
+      g = gt.astype(np.float32)
+      if seq == 'rectified14':
+        g = g[:, 180:590]
+      g = g[(g > 1e-3) & (g < 150)]
+      expected.append(np.mean(np.abs(g - np.median(g)) / g))
+  (tmp_path / 'calibration').mkdir()  # ignored: holds no image01
+  samples = protocols.hamlyn_samples(str(tmp_path))
+  assert [(s[0], s[1].name) for s in samples] == [
+      ('rectified01', '0000000000.jpg'), ('rectified01', '0000000001.jpg'),
+      ('rectified14', '0000000000.jpg'), ('rectified14', '0000000001.jpg')]
+  image, gt = protocols.load_hamlyn_sample(*samples[2], 16, 20)
+  assert image.shape == (16, 20, 3) and gt.shape == (28, 410)
+  res = protocols.hamlyn_depth(Predictor('const', depth=_constant_depth), _config(tmp_path),
+                               log=lambda _: None)
+  assert res['num_frames'] == 4
+  assert res['abs_rel'] == pytest.approx(np.mean(expected), rel=1e-5)
+
+
+def test_stereomis_gt_conversion_and_ate(tmp_path, rng):
+  seq = tmp_path / 'P3'
+  (seq / 'video_frames').mkdir(parents=True)
+  n = 12
+  c2w = np.tile(np.eye(4), (n, 1, 1))
+  c2w[:, :3, :3] = Rotation.from_rotvec(rng.normal(0, 0.1, (n, 3))).as_matrix()
+  c2w[:, :3, 3] = np.cumsum(rng.normal(0, 0.002, (n, 3)), 0)  # metres
+  exports.write_tum(str(seq / 'groundtruth.txt'), c2w, timestamps=np.arange(1, n + 1))
+  for k in range(3, 10):
+    cv2.imwrite(str(seq / 'video_frames' / f'{k:06d}l.png'), np.zeros((32, 40, 3), np.uint8))
+  gt = protocols.stereomis_gt_relative(str(seq / 'groundtruth.txt'), 3, 9)
+  # G_n = C_n^-1 C_n+1 with translations in mm; frame n is line n.
+  c_mm = c2w.copy()
+  c_mm[:, :3, 3] *= 1000.0
+  np.testing.assert_allclose(gt[0], np.linalg.inv(c_mm[3 - 1]) @ c_mm[4 - 1], atol=1e-6)
+  assert gt.shape == (6, 4, 4)
+
+  calls = []
+
+  def pose(a, b):
+    assert a.shape == b.shape == (len(a), 16, 20, 3)
+    out = gt[len(calls):len(calls) + len(a)].copy()
+    out[:, :3, 3] *= 0.01  # any global scale scores zero
+    calls.extend([0] * len(a))
+    return out
+
+  config = _config(tmp_path, stereomis={'sequence': 'P3', 'first_frame': 3, 'last_frame': 9})
+  res = protocols.stereomis_pose(Predictor('gt', pose=pose), config, log=lambda _: None)
+  assert len(calls) == 6 and res['num_snippets'] == 5
+  assert res['ate_mean'] == pytest.approx(0.0, abs=1e-9)
+  assert res['ate_rmse_sim3'] == pytest.approx(0.0, abs=1e-6)

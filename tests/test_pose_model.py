@@ -1,0 +1,107 @@
+"""Reloc3r module behaviour: config builder, adapters, symmetry, remat and bfloat16."""
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import pytest
+import torch
+from flax import traverse_util
+
+from configs import default
+from endofast3r_jax.models.reloc3r import Reloc3r, pose_model_from_config
+from endofast3r_jax.weights.reloc3r import reloc3r_variables_from_state_dict
+from tests.pose_torch_reference import TorchReloc3r, randomize_
+
+TINY = dict(enc_width=64, enc_depth=2, enc_heads=4, dec_width=32, dec_depth=2, dec_heads=2,
+            head_width=32)
+
+
+def _tiny_pose_config(kind: str) -> ml_collections.ConfigDict:
+  cfg = default.get_config().model.pose
+  cfg.update(TINY)
+  for name, depth in (('adapter_encoder', 2), ('adapter_decoder', 2)):
+    cfg[name] = default.adapter_config(kind, (4,) * depth)
+  return cfg
+
+
+@pytest.fixture(scope='module')
+def views():
+  rng = np.random.default_rng(0)
+  return tuple(jnp.asarray(rng.uniform(-1, 1, (2, 32, 48, 3)), jnp.float32) for _ in range(2))
+
+
+def test_from_config_with_domora_matches_reference_at_init(views):
+  """Zero-initialised DoMoRA leaves leave the loaded network exactly Reloc3r."""
+  cfg = _tiny_pose_config('domora')
+  cfg.head = 'reloc3r'
+  model = pose_model_from_config(cfg)
+  torch_model = TorchReloc3r('reloc3r', **TINY).eval()
+  sd = randomize_(torch_model, seed=5)
+  variables = reloc3r_variables_from_state_dict(model, sd)
+  flat = traverse_util.flatten_dict(variables['params'], sep='/')
+  adapted = sorted({k.split('/adapter/')[0] for k in flat if '/adapter/' in k})
+  assert adapted == ['dec_blocks_0/attn/qkv', 'dec_blocks_1/attn/qkv',
+                     'enc_blocks_0/attn/qkv', 'enc_blocks_1/attn/qkv']
+  with torch.no_grad():
+    ref = torch_model(*(torch.from_numpy(np.asarray(v)).permute(0, 3, 1, 2) for v in views))
+  out = jax.jit(model.apply, static_argnames='train')(variables, *views, train=True,
+                                                      rngs={'dropout': jax.random.PRNGKey(1)})
+  np.testing.assert_allclose(np.asarray(out['tokens'][1]), ref[1].numpy(), atol=2e-5)
+  np.testing.assert_allclose(np.asarray(out['pose']), ref[2].numpy(), atol=2e-5)
+
+
+def test_from_config_rejects_rank_list_of_wrong_length():
+  cfg = _tiny_pose_config('none')
+  cfg.adapter_encoder = default.adapter_config('none', (4, 4, 4))
+  with pytest.raises(ValueError, match='3 entries for 2 blocks'):
+    pose_model_from_config(cfg)
+
+
+def test_swapping_views_swaps_tokens(views):
+  """One shared decoder, updated symmetrically: f(v2, v1) tokens = f(v1, v2) tokens swapped."""
+  model = Reloc3r(head='reloc3rx', **TINY)
+  variables = model.init(jax.random.PRNGKey(0), *views)
+  apply = jax.jit(model.apply)
+  a, b = apply(variables, *views), apply(variables, views[1], views[0])
+  np.testing.assert_allclose(np.asarray(a['tokens'][0]), np.asarray(b['tokens'][1]), atol=1e-6)
+  np.testing.assert_allclose(np.asarray(a['tokens'][1]), np.asarray(b['tokens'][0]), atol=1e-6)
+
+
+def test_remat_gives_same_values_and_gradients(views):
+  plain = Reloc3r(head='reloc3rx', **TINY)
+  remat = Reloc3r(head='reloc3rx', remat=True, **TINY)
+  variables = plain.init(jax.random.PRNGKey(0), *views)
+
+  def loss(model):
+    def fn(params):
+      out = model.apply({'params': params}, *views, train=True)
+      return jnp.sum(out['pose'][:, :3, 3]) + jnp.mean(out['tokens'][1] ** 2)
+    return jax.jit(jax.value_and_grad(fn))(variables['params'])
+
+  (v0, g0), (v1, g1) = loss(plain), loss(remat)
+  np.testing.assert_allclose(v0, v1, rtol=1e-6)
+  for x, y in zip(jax.tree.leaves(g0), jax.tree.leaves(g1)):
+    np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-6, rtol=1e-5)
+
+
+def test_bfloat16_compute_keeps_float32_params_and_head(views):
+  model32 = Reloc3r(head='reloc3r', **TINY)
+  model16 = Reloc3r(head='reloc3r', dtype=jnp.bfloat16, **TINY)
+  variables = model32.init(jax.random.PRNGKey(0), *views)
+  assert {x.dtype for x in jax.tree.leaves(model16.init(jax.random.PRNGKey(0), *views))} == {
+      jnp.dtype(jnp.float32)}
+  out32 = jax.jit(model32.apply)(variables, *views)
+  out16 = jax.jit(model16.apply)(variables, *views)
+  assert out16['tokens'][1].dtype == jnp.bfloat16 and out16['pose'].dtype == jnp.float32
+  ref = np.asarray(out32['tokens'][1])
+  err = np.max(np.abs(np.asarray(out16['tokens'][1], np.float32) - ref))
+  assert err < 0.05 * np.max(np.abs(ref))
+
+
+def test_rejects_bad_inputs(views):
+  model = Reloc3r(head='reloc3r', **TINY)
+  with pytest.raises(ValueError, match='multiple of 16'):
+    model.init(jax.random.PRNGKey(0), views[0][:, :30], views[1][:, :30])
+  with pytest.raises(AssertionError):
+    model.init(jax.random.PRNGKey(0), views[0], views[1][:, :16])

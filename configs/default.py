@@ -124,6 +124,10 @@ def get_config() -> ml_collections.ConfigDict:
       'flow_smoothness_weight': 1e-3,
       'occlusion_threshold': 0.95,
       'num_scales': 4,
+      # Optical-flow warp (SpatialTransformer): True = AF-SfMLearner's intent (coordinates
+      # normalised by size - 1, zero flow = identity); False = what the released code does under
+      # PyTorch >= 1.3 (grid_sample's default). docs/objective.md.
+      'flow_align_corners': True,
   })
 
   # ---------------------------------------------------------------- optimisation

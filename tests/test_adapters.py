@@ -9,6 +9,7 @@ import ml_collections
 import numpy as np
 import pytest
 import torch
+from flax import traverse_util
 
 from configs import default
 from endofast3r_jax import adapters as A
@@ -163,8 +164,7 @@ def test_domora_matches_torch_reference_values_and_gradients(d_in, d_out, r):
   (y_t * torch.tensor(cot)).sum().backward()
 
   flat = A.convert_adapter_state(sd, 'p', 'qkv')
-  tree = {'kernel': flat['qkv/kernel'], 'bias': flat['qkv/bias'],
-          'adapter': {k.split('/')[-1]: jnp.asarray(v) for k, v in flat.items() if '/adapter/' in k}}
+  tree = jax.tree.map(jnp.asarray, traverse_util.unflatten_dict(flat, sep='/')['qkv'])
   layer = A.AdaptedDense(d_out, A.AdapterSpec('domora', r, r))
   y, vjp = jax.vjp(lambda p: layer.apply({'params': p}, jnp.asarray(x)), tree)
   np.testing.assert_allclose(y, y_t.detach().numpy(), rtol=1e-5, atol=2e-5)

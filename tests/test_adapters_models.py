@@ -71,12 +71,13 @@ def test_ablation_counts(module):
   assert stats['depth_trainable'] == stats['depth_adapter'] + 2_654_657  # neck + head
 
 
-def _randomize(params, key):
-  leaves, tree = jax.tree_util.tree_flatten_with_path(params)
-  keys = jax.random.split(key, len(leaves))
-  return jax.tree_util.tree_unflatten(tree, [
-      v + 0.05 * jax.random.normal(k, v.shape) if 'adapter' in [q.key for q in p] else v
-      for (p, v), k in zip(leaves, keys)])
+def _random_params(model, x, seed):
+  """Random values in every leaf, adapters included (a 'trained' model) without running init,
+  whose XLA compile is the slow part of a small model."""
+  shapes = jax.eval_shape(model.init, KEY, x)['params']
+  rng = np.random.default_rng(seed)
+  return jax.tree.map(lambda s: jnp.asarray(0.1 * rng.standard_normal(s.shape), jnp.float32),
+                      shapes)
 
 
 def _tiny_depth_config(kind):
@@ -91,10 +92,11 @@ def _tiny_depth_config(kind):
 def test_merged_depth_model_equals_adapted_one():
   x = jax.random.uniform(KEY, (1, 28, 42, 3))
   adapted = depth_model_from_config(_tiny_depth_config('domora'))
-  params = _randomize(adapted.init(KEY, x)['params'], jax.random.PRNGKey(1))
+  params = _random_params(adapted, x, seed=1)
   plain = depth_model_from_config(_tiny_depth_config('none'))
   merged = adapters.merge_adapters(params)
-  assert jax.tree.structure(merged) == jax.tree.structure(plain.init(KEY, x)['params'])
+  assert jax.tree.structure(merged) == jax.tree.structure(
+      jax.eval_shape(plain.init, KEY, x)['params'])
   y = jax.jit(adapted.apply)({'params': params}, x)
   y_merged = jax.jit(plain.apply)({'params': merged}, x)
   for a, b in zip(y, y_merged):

@@ -88,7 +88,8 @@ def test_pos_embed_original_rule_matches_original(original, hw, rng):
   grid = (hw[0] // 14, hw[1] // 14)
   tokens = torch.zeros(1, 1 + grid[0] * grid[1], pos.shape[-1])
   # The original names its arguments (w, h) but passes (H, W).
-  ref = model.pretrained.interpolate_pos_encoding(tokens, hw[0], hw[1]).numpy()
+  with torch.no_grad():
+    ref = model.pretrained.interpolate_pos_encoding(tokens, hw[0], hw[1]).numpy()
   out = dinov2.interpolate_pos_embed(jnp.asarray(pos.numpy()), grid, hw, 'original')
   np.testing.assert_allclose(np.asarray(out), ref, rtol=0, atol=1e-6)
 

@@ -46,8 +46,12 @@ def tiny():
   return sd, views.transpose(0, 1, 3, 4, 2), ref
 
 
+_APPLY = {head: jax.jit(Reloc3r(head=head, **TINY).apply) for head in ('reloc3r', 'reloc3rx')}
+
+
 def _check_outputs(model, variables, views, ref, with_pose=True):
-  out = jax.jit(model.apply)(variables, *views)
+  assert model == Reloc3r(head=model.head, **TINY)
+  out = _APPLY[model.head](variables, *views)
   for ours, expected in zip(out['tokens'], ref[:2]):
     np.testing.assert_allclose(np.asarray(ours), expected, atol=2e-5)
   if with_pose:

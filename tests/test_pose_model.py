@@ -15,6 +15,16 @@ from tests.pose_torch_reference import TorchReloc3r, randomize_
 
 TINY = dict(enc_width=64, enc_depth=2, enc_heads=4, dec_width=32, dec_depth=2, dec_heads=2,
             head_width=32)
+SMALLER = dict(TINY, enc_depth=1, dec_depth=1)
+
+
+
+
+@pytest.fixture(scope='module')
+def variables():
+  """Random weights for ``SMALLER`` through the importer (cheaper than compiling an init)."""
+  sd = randomize_(TorchReloc3r('reloc3r', **SMALLER), seed=2)
+  return reloc3r_variables_from_state_dict(Reloc3r(head='reloc3r', **SMALLER), sd)
 
 
 def _tiny_pose_config(kind: str) -> ml_collections.ConfigDict:
@@ -44,7 +54,7 @@ def test_from_config_with_domora_matches_reference_at_init(views):
   assert adapted == ['dec_blocks_0/attn/qkv', 'dec_blocks_1/attn/qkv',
                      'enc_blocks_0/attn/qkv', 'enc_blocks_1/attn/qkv']
   with torch.no_grad():
-    ref = torch_model(*(torch.from_numpy(np.asarray(v)).permute(0, 3, 1, 2) for v in views))
+    ref = torch_model(*(torch.from_numpy(np.array(v)).permute(0, 3, 1, 2) for v in views))
   out = jax.jit(model.apply, static_argnames='train')(variables, *views, train=True,
                                                       rngs={'dropout': jax.random.PRNGKey(1)})
   np.testing.assert_allclose(np.asarray(out['tokens'][1]), ref[1].numpy(), atol=2e-5)
@@ -58,20 +68,18 @@ def test_from_config_rejects_rank_list_of_wrong_length():
     pose_model_from_config(cfg)
 
 
-def test_swapping_views_swaps_tokens(views):
+def test_swapping_views_swaps_tokens(views, variables):
   """One shared decoder, updated symmetrically: f(v2, v1) tokens = f(v1, v2) tokens swapped."""
-  model = Reloc3r(head='reloc3rx', **TINY)
-  variables = model.init(jax.random.PRNGKey(0), *views)
+  model = Reloc3r(head='reloc3r', **SMALLER)
   apply = jax.jit(model.apply)
   a, b = apply(variables, *views), apply(variables, views[1], views[0])
   np.testing.assert_allclose(np.asarray(a['tokens'][0]), np.asarray(b['tokens'][1]), atol=1e-6)
   np.testing.assert_allclose(np.asarray(a['tokens'][1]), np.asarray(b['tokens'][0]), atol=1e-6)
 
 
-def test_remat_gives_same_values_and_gradients(views):
-  plain = Reloc3r(head='reloc3rx', **TINY)
-  remat = Reloc3r(head='reloc3rx', remat=True, **TINY)
-  variables = plain.init(jax.random.PRNGKey(0), *views)
+def test_remat_gives_same_values_and_gradients(views, variables):
+  plain = Reloc3r(head='reloc3r', **SMALLER)
+  remat = Reloc3r(head='reloc3r', remat=True, **SMALLER)
 
   def loss(model):
     def fn(params):
@@ -85,12 +93,11 @@ def test_remat_gives_same_values_and_gradients(views):
     np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-6, rtol=1e-5)
 
 
-def test_bfloat16_compute_keeps_float32_params_and_head(views):
-  model32 = Reloc3r(head='reloc3r', **TINY)
-  model16 = Reloc3r(head='reloc3r', dtype=jnp.bfloat16, **TINY)
-  variables = model32.init(jax.random.PRNGKey(0), *views)
-  assert {x.dtype for x in jax.tree.leaves(model16.init(jax.random.PRNGKey(0), *views))} == {
-      jnp.dtype(jnp.float32)}
+def test_bfloat16_compute_keeps_float32_params_and_head(views, variables):
+  model32 = Reloc3r(head='reloc3r', **SMALLER)
+  model16 = Reloc3r(head='reloc3r', dtype=jnp.bfloat16, **SMALLER)
+  shapes16 = jax.eval_shape(model16.init, jax.random.PRNGKey(0), *views)
+  assert {x.dtype for x in jax.tree.leaves(shapes16)} == {jnp.dtype(jnp.float32)}
   out32 = jax.jit(model32.apply)(variables, *views)
   out16 = jax.jit(model16.apply)(variables, *views)
   assert out16['tokens'][1].dtype == jnp.bfloat16 and out16['pose'].dtype == jnp.float32
@@ -100,8 +107,8 @@ def test_bfloat16_compute_keeps_float32_params_and_head(views):
 
 
 def test_rejects_bad_inputs(views):
-  model = Reloc3r(head='reloc3r', **TINY)
+  model = Reloc3r(head='reloc3r', **SMALLER)
   with pytest.raises(ValueError, match='multiple of 16'):
-    model.init(jax.random.PRNGKey(0), views[0][:, :30], views[1][:, :30])
+    jax.eval_shape(model.init, jax.random.PRNGKey(0), views[0][:, :30], views[1][:, :30])
   with pytest.raises(AssertionError):
-    model.init(jax.random.PRNGKey(0), views[0], views[1][:, :16])
+    jax.eval_shape(model.init, jax.random.PRNGKey(0), views[0], views[1][:, :16])

@@ -50,8 +50,8 @@ def adjust_saturation(image: np.ndarray, factor: float) -> np.ndarray:
 
 def rgb_to_hsv(image: np.ndarray) -> np.ndarray:
   """[..., 3] RGB in [0, 1] → HSV in [0, 1] (torchvision's ``_rgb2hsv``; h = 0 for greys)."""
-  r, g, b = np.moveaxis(image, -1, 0)
-  maxc, minc = image.max(-1), image.min(-1)
+  r, g, b = np.ascontiguousarray(np.moveaxis(image, -1, 0))
+  maxc, minc = np.maximum(np.maximum(r, g), b), np.minimum(np.minimum(r, g), b)
   grey = maxc == minc
   chroma = maxc - minc
   s = chroma / np.where(grey, 1.0, maxc)
@@ -64,18 +64,11 @@ def rgb_to_hsv(image: np.ndarray) -> np.ndarray:
 
 
 def hsv_to_rgb(hsv: np.ndarray) -> np.ndarray:
-  """Inverse of ``rgb_to_hsv`` (torchvision's ``_hsv2rgb``)."""
-  h, s, v = np.moveaxis(hsv, -1, 0)
-  sector = np.floor(h * 6.0)
-  f = h * 6.0 - sector
-  sector = sector.astype(np.int64) % 6
-  p = np.clip(v * (1.0 - s), 0.0, 1.0)
-  q = np.clip(v * (1.0 - s * f), 0.0, 1.0)
-  t = np.clip(v * (1.0 - s * (1.0 - f)), 0.0, 1.0)
-  r = np.choose(sector, [v, q, p, p, t, v])
-  g = np.choose(sector, [t, v, v, q, p, p])
-  b = np.choose(sector, [p, p, t, v, v, q])
-  return np.stack([r, g, b], -1).astype(np.float32)
+  """Inverse of ``rgb_to_hsv``: torchvision's ``_hsv2rgb`` written without the sector switch,
+  channel c = v − v·s·clip(min(k, 4 − k), 0, 1) with k = (n_c + 6h) mod 6, n = (5, 3, 1)."""
+  h, s, v = hsv[..., 0:1], hsv[..., 1:2], hsv[..., 2:3]
+  k = (np.array([5.0, 3.0, 1.0], np.float32) + 6.0 * h) % 6.0
+  return (v - v * s * np.clip(np.minimum(k, 4.0 - k), 0.0, 1.0)).astype(np.float32)
 
 
 def adjust_hue(image: np.ndarray, shift: float) -> np.ndarray:

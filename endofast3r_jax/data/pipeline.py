@@ -161,11 +161,12 @@ class BatchIterator:
       shapes = {k: [s[k].shape for s in samples] for k in samples[0]}
       raise DataError(f'{label}: samples of different shapes cannot be batched: {shapes}') from e
 
-  def close(self) -> None:
+  def close(self, wait: bool = True) -> None:
+    """Cancels queued work and stops the workers (waiting for running samples if ``wait``)."""
     if not self._closed:
       self._closed = True
       self._queue.clear()
-      self._pool.shutdown(wait=True, cancel_futures=True)
+      self._pool.shutdown(wait=wait, cancel_futures=True)
 
   def __enter__(self) -> 'BatchIterator':
     return self
@@ -174,7 +175,7 @@ class BatchIterator:
     self.close()
 
   def __del__(self) -> None:
-    self.close()
+    self.close(wait=False)
 
 
 def train_batches(config, *, start_step: int = 0, process_index: int = 0,

@@ -36,6 +36,7 @@ import concurrent.futures
 import dataclasses
 import functools
 import json
+import multiprocessing
 import os
 import pathlib
 import time
@@ -48,6 +49,7 @@ import scipy.fft
 from endofast3r_jax.data import images
 from endofast3r_jax.data import scared
 from endofast3r_jax.data import splits as splits_lib
+from endofast3r_jax.data.errors import DataError
 from endofast3r_jax.data.splits import SplitLine
 
 DEPTH_SCALE = 100.0  # uint16 depth PNG units per mm (0.01 mm steps, up to 655 mm)
@@ -456,7 +458,9 @@ def generate(out_dir: str | os.PathLike[str], sequences: int, frames: int, seed:
   workers = workers or min(sequences, os.cpu_count() or 1)
   args = [(str(out), s, frames, seed, height, width) for s in range(1, sequences + 1)]
   if workers > 1:
-    with concurrent.futures.ProcessPoolExecutor(workers) as pool:
+    # spawn, not fork: the caller may be a training process with JAX's threads running.
+    context = multiprocessing.get_context('spawn')
+    with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context) as pool:
       list(pool.map(_render_sequence, *zip(*args)))
   else:
     for a in args:
@@ -504,7 +508,7 @@ def pose_fn(root: str | os.PathLike[str]):
       try:
         cache[line.folder] = np.load(path)['cam_to_world']
       except (OSError, KeyError, ValueError) as e:
-        raise scared.DataError(f'{path}: cannot read cam_to_world (split line {line.where}): '
+        raise DataError(f'{path}: cannot read cam_to_world (split line {line.where}): '
                                f'{e}') from e
     c = cache[line.folder]
     centre = c[line.frame - 1]

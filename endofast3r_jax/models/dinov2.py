@@ -188,12 +188,12 @@ class DinoV2(nn.Module):
 
     block_cls = nn.remat(Block, static_argnums=(2,)) if self.remat else Block
     norm = nn.LayerNorm(epsilon=1e-6, dtype=self.dtype, name='norm')
-    outputs = []
+    taken = {}
     for i in range(cfg.depth):
       spec = self.adapters[i] if self.adapters else None
       tokens = block_cls(cfg.num_heads, cfg.mlp_ratio, spec, spec, self.dtype,
                          name=f'blocks_{i}')(tokens, train)
       if i in cfg.out_indices:
-        outputs.append(norm(tokens)[:, 1:].reshape(batch, *grid_hw, cfg.width))
-    return tuple(outputs)
+        taken[i] = norm(tokens)[:, 1:].reshape(batch, *grid_hw, cfg.width)
+    return tuple(taken[i] for i in cfg.out_indices)
 

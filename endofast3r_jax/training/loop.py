@@ -171,7 +171,7 @@ def _config_json(config: ml_collections.ConfigDict) -> dict[str, Any]:
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
                        task: Task | None = None,
                        resume: bool | None = None) -> progress.RunSummary:
-  """Trains ``config`` in ``workdir``; returns the run summary (also printed and logged).
+  """Trains ``config`` in ``workdir``; returns the run summary (``summary.format()`` prints it).
 
   Args:
     config: a full config (``configs/default.py`` fields).
@@ -309,6 +309,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
       if pending is not None:
         handle(*pending)
     finally:
+      getattr(batches, 'close', lambda: None)()
       bar.close()
       checkpointer.close()
       writer.close()
@@ -318,6 +319,4 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
       seconds=time.time() - t_start, total_skips=int(jax.device_get(state.total_skips)),
       last_train=last_train, evals=evals, best_metric=config.checkpoint.best_metric,
       best_step=best['step'], best_value=best['value'], checkpoint_dir=checkpointer.directory)
-  if is_main:
-    log.info('\n%s', summary.format())
   return summary

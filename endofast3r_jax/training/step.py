@@ -81,11 +81,13 @@ def _run_phase(phase: Phase, lr: jax.Array, params: PyTree, batch_stats: PyTree,
   return params, batch_stats, opt_state, ok, metrics, aux.get('outputs', {})
 
 
-def make_train_step(phases: tuple[Phase, ...], schedule: optax.Schedule) -> StepFn:
+def make_train_step(phases: tuple[Phase, ...], schedule: optax.Schedule,
+                    output_keys: tuple[str, ...] = ('disp0',)) -> StepFn:
   """The single-device step: ``(state, batch) -> (state, metrics, outputs)``.
 
   The phases run in order on the same batch; each sees the params and batch statistics left
-  by the one before. ``outputs`` are the last phase's small outputs (e.g. ``disp0``).
+  by the one before. ``outputs`` are the ``output_keys`` of the last phase's outputs (the
+  others are dropped inside the compiled step, so they cost nothing).
   """
 
   def train_step(state: TrainState, batch: Mapping[str, jax.Array]):
@@ -108,7 +110,7 @@ def make_train_step(phases: tuple[Phase, ...], schedule: optax.Schedule) -> Step
         consecutive_skips=consecutive, total_skips=state.total_skips + skipped)
     metrics.update(skipped=skipped, consecutive_skips=consecutive,
                    total_skips=new_state.total_skips)
-    return new_state, metrics, outputs
+    return new_state, metrics, {k: v for k, v in outputs.items() if k in output_keys}
 
   return train_step
 
@@ -154,6 +156,8 @@ class DataParallel:
     """This host's slice of the global batch → global arrays sharded along the batch axis."""
     def put(x):
       x = np.asarray(x)
+      if x.dtype == np.int64:  # e.g. sample indices; JAX runs without x64
+        x = x.astype(np.int32)
       global_shape = (x.shape[0] * jax.process_count(),) + x.shape[1:]
       return jax.make_array_from_process_local_data(self.batch_sharding, x, global_shape)
     return {k: put(v) for k, v in local_batch.items()}

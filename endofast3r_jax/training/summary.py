@@ -107,3 +107,43 @@ def _table(rows: list[tuple[str, int, int, int]], notes: list[str]) -> str:
   rule = '-' * len(fmt(header))
   return '\n'.join([fmt(header), rule, *(fmt(r) for r in lines[:-1]), rule, fmt(lines[-1]),
                     *notes])
+
+
+def depth_and_pose_shapes(config: Any) -> dict[str, Any]:
+  """Parameter shapes of the depth and pose networks of ``config`` (``jax.eval_shape``)."""
+  import jax.numpy as jnp
+
+  from endofast3r_jax.models.depth_anything import depth_model_from_config
+  from endofast3r_jax.models.reloc3r import pose_model_from_config
+
+  key = jax.random.PRNGKey(0)
+  image = jnp.zeros((1, config.data.height, config.data.width, 3))
+  pose_image = jnp.zeros((1, config.model.pose.image_height, config.model.pose.image_width, 3))
+  depth = depth_model_from_config(config.model.depth)
+  pose = pose_model_from_config(config.model.pose)
+  return {'depth': jax.eval_shape(depth.init, key, image)['params'],
+          'pose': jax.eval_shape(pose.init, key, pose_image, pose_image)['params']}
+
+
+def ablation_table(config_paths: list[str]) -> str:
+  """A markdown table of the adapter and trainable counts of each config file (depth, pose)."""
+  import importlib.util
+
+  rows = ['| config | kind | depth adapter | depth trainable (as the paper counts) '
+          '| pose adapter | pose trainable |', '|---|---|---:|---:|---:|---:|']
+  for path in config_paths:
+    spec = importlib.util.spec_from_file_location('_summary_config', path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    config = module.get_config()
+    _, s = parameter_summary(depth_and_pose_shapes(config), config.trainable)
+    rows.append(f'| `{path}` | {config.model.depth.adapter.kind} | {s["depth_adapter"]:,} '
+                f'| {s["depth_trainable"]:,} ({s["depth_trainable_reference"]:,}) '
+                f'| {s["pose_adapter"]:,} | {s["pose_trainable"]:,} |')
+  return '\n'.join(rows)
+
+
+if __name__ == '__main__':
+  import sys
+
+  print(ablation_table(sys.argv[1:]))

@@ -58,6 +58,11 @@ def main(argv) -> None:
     raise app.UsageError('--config is required, e.g. --config configs/demo.py')
   logging.basicConfig(level=logging.INFO, format='%(asctime)s %(levelname)s %(message)s',
                       stream=sys.stderr, force=True)
+  # orbax logs every manager option at INFO, and warns on each save without validation
+  # metrics (by design here: periodic saves carry none).
+  absl_logger = logging.getLogger('absl')
+  absl_logger.setLevel(logging.WARNING)
+  absl_logger.addFilter(lambda record: 'tracked_metric' not in record.getMessage())
   # pylint: disable=g-import-not-at-top
   from endofast3r_jax.training import loop
   # pylint: enable=g-import-not-at-top

@@ -236,9 +236,11 @@ def dora_weight(kernel: jnp.ndarray, lora_a: jnp.ndarray, lora_b: jnp.ndarray,
   """
   chex.assert_rank(kernel, 2)
   chex.assert_shape(magnitude_delta, (kernel.shape[1],))
-  magnitude = jax.lax.stop_gradient(jnp.linalg.norm(kernel, axis=0)) + magnitude_delta
   direction = kernel + scale * (lora_a @ lora_b)
-  norm = jnp.linalg.norm(direction, axis=0)
+  # One reduction for both norms, so that with B = 0 they are bitwise equal (W' = W0 exactly)
+  # even where XLA would fuse two separate reductions differently.
+  norm_w0, norm = jnp.linalg.norm(jnp.stack([jax.lax.stop_gradient(kernel), direction]), axis=1)
+  magnitude = norm_w0 + magnitude_delta
   if detach_norm:
     norm = jax.lax.stop_gradient(norm)
   return direction * (magnitude / norm)

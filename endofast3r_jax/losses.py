@@ -36,10 +36,14 @@ def ssim_loss(x: jnp.ndarray, y: jnp.ndarray) -> jnp.ndarray:
   chex.assert_rank(x, 4)
   chex.assert_equal_shape([x, y])
   c1, c2 = 0.01**2, 0.03**2
-  mu_x, mu_y = _box3(x), _box3(y)
-  sigma_x = _box3(x * x) - mu_x**2
-  sigma_y = _box3(y * y) - mu_y**2
-  sigma_xy = _box3(x * y) - mu_x * mu_y
+  # (Co)variances from images shifted by 0.5: the same E[xy] - E[x]E[y], with less float32
+  # cancellation (the float32 reference itself is off by up to ~7e-5 on smooth images).
+  xc, yc = x - 0.5, y - 0.5
+  mu_xc, mu_yc = _box3(xc), _box3(yc)
+  mu_x, mu_y = mu_xc + 0.5, mu_yc + 0.5
+  sigma_x = _box3(xc * xc) - mu_xc**2
+  sigma_y = _box3(yc * yc) - mu_yc**2
+  sigma_xy = _box3(xc * yc) - mu_xc * mu_yc
   numerator = (2 * mu_x * mu_y + c1) * (2 * sigma_xy + c2)
   denominator = (mu_x**2 + mu_y**2 + c1) * (sigma_x + sigma_y + c2)
   return jnp.clip((1 - numerator / denominator) / 2, 0, 1)

@@ -22,13 +22,20 @@ def _spec(kind, rank=8, mora_rank=14, **kw):
   return A.AdapterSpec(kind, rank, mora_rank if kind in ('mora', 'domora') else 0, **kw)
 
 
-def _randomize(params, key, scale=0.05):
+def _init(layer, x, seed=1):
+  return jax.jit(layer.init)(jax.random.PRNGKey(seed), x)['params']
+
+
+def _apply(layer, params, x, **kwargs):
+  return jax.jit(layer.apply, static_argnames='train')({'params': params}, x, **kwargs)
+
+
+def _randomize(params, seed, scale=0.05):
   """Nonzero values in every adapter leaf (a 'trained' adapter)."""
-  leaves, tree = jax.tree_util.tree_flatten_with_path(params)
-  keys = jax.random.split(key, len(leaves))
-  out = [v + scale * jax.random.normal(k, v.shape) if 'adapter' in [q.key for q in p] else v
-         for (p, v), k in zip(leaves, keys)]
-  return jax.tree_util.tree_unflatten(tree, out)
+  rng = np.random.default_rng(seed)
+  return jax.tree_util.tree_map_with_path(
+      lambda p, v: v + scale * rng.standard_normal(v.shape, np.float32)
+      if 'adapter' in [q.key for q in p] else v, params)
 
 
 @pytest.mark.parametrize('kind', KINDS)
@@ -36,13 +43,16 @@ def test_fresh_adapter_equals_unadapted_for_any_loaded_kernel(kind):
   d_in, d_out = 48, 96
   x = jax.random.normal(jax.random.PRNGKey(0), (2, 5, d_in))
   layer = A.AdaptedDense(d_out, _spec(kind, rank=6, mora_rank=10))
-  params = layer.init(jax.random.PRNGKey(1), x)['params']
+  params = _init(layer, x)
   # A checkpoint replaces the frozen W0 and b0 after init: still an identity adapter.
   w0 = jax.random.normal(jax.random.PRNGKey(2), (d_in, d_out))
   b0 = jax.random.normal(jax.random.PRNGKey(3), (d_out,))
+  if 'lora_a' in params['adapter']:  # torch kaiming_uniform_(a=sqrt(5)): U(-1/sqrt(in), ...)
+    assert float(jnp.abs(params['adapter']['lora_a']).max()) <= 1 / math.sqrt(d_in)
+    assert float(jnp.abs(params['adapter']['lora_a']).max()) > 0.8 / math.sqrt(d_in)
   params = {**params, 'kernel': w0, 'bias': b0}
   plain = A.AdaptedDense(d_out).apply({'params': {'kernel': w0, 'bias': b0}}, x)
-  adapted = layer.apply({'params': params}, x)
+  adapted = _apply(layer, params, x)
   np.testing.assert_array_equal(np.asarray(adapted), np.asarray(plain))
 
 
@@ -60,10 +70,10 @@ def test_merge_parity(kind, mora_type):
   spec = _spec(kind, rank=6, mora_rank=10, mora_type=mora_type, lora_alpha=12.0)
   x = jax.random.normal(jax.random.PRNGKey(0), (4, d_in))
   layer = A.AdaptedDense(d_out, spec)
-  params = _randomize(layer.init(jax.random.PRNGKey(1), x)['params'], jax.random.PRNGKey(2))
+  params = _randomize(_init(layer, x), 2)
   merged = A.merge_adapters({'blk': {'qkv': params}}, mora_type=mora_type, lora_alpha=12.0)
   assert set(merged['blk']['qkv']) == {'kernel', 'bias'}
-  y = layer.apply({'params': params}, x)
+  y = _apply(layer, params, x)
   y_merged = A.AdaptedDense(d_out).apply({'params': merged['blk']['qkv']}, x)
   assert float(jnp.abs(y - y_merged).max()) < 1e-5
   assert float(jnp.abs(y - A.AdaptedDense(d_out).apply({'params': params}, x)).max()) > 1e-3
@@ -168,7 +178,7 @@ def test_domora_matches_torch_reference_values_and_gradients(d_in, d_out, r):
   layer = A.AdaptedDense(d_out, A.AdapterSpec('domora', r, r))
   y, vjp = jax.vjp(lambda p: layer.apply({'params': p}, jnp.asarray(x)), tree)
   np.testing.assert_allclose(y, y_t.detach().numpy(), rtol=1e-5, atol=2e-5)
-  (g,) = vjp(jnp.asarray(cot))
+  (g,) = jax.jit(vjp)(jnp.asarray(cot))
   ga = g['adapter']
   tol = dict(rtol=1e-4, atol=1e-4)
   # Trainables of the reference: weight_m, bias, lora_A, lora_B, MoRA M.
@@ -182,16 +192,15 @@ def test_domora_matches_torch_reference_values_and_gradients(d_in, d_out, r):
 def test_dora_detached_norm_changes_gradients_not_values():
   x = jax.random.normal(jax.random.PRNGKey(0), (4, 32))
   base = A.AdaptedDense(24, _spec('dora', rank=4))
-  params = _randomize(base.init(jax.random.PRNGKey(1), x)['params'], jax.random.PRNGKey(2), 0.3)
+  params = _randomize(_init(base, x), 2, 0.3)
   detached = A.AdaptedDense(24, _spec('dora', rank=4, dora_detach_norm=True))
 
-  def loss(p, layer):
-    return jnp.sum(jnp.sin(layer.apply({'params': p}, x)))
+  def grad(layer):
+    return jax.jit(jax.grad(lambda p: jnp.sum(jnp.sin(layer.apply({'params': p}, x)))))(params)
 
-  np.testing.assert_array_equal(base.apply({'params': params}, x),
-                                detached.apply({'params': params}, x))
-  g_ref = jax.grad(loss)(params, base)['adapter']
-  g_det = jax.grad(loss)(params, detached)['adapter']
+  np.testing.assert_array_equal(_apply(base, params, x),
+                                _apply(detached, params, x))
+  g_ref, g_det = grad(base)['adapter'], grad(detached)['adapter']
   for name in ('lora_a', 'lora_b'):
     assert float(jnp.abs(g_ref[name] - g_det[name]).max()) > 1e-4
   np.testing.assert_allclose(g_ref['bias_delta'], g_det['bias_delta'], rtol=1e-6)
@@ -200,25 +209,24 @@ def test_dora_detached_norm_changes_gradients_not_values():
 def test_mora_dropout_only_in_training_and_only_on_its_branch():
   x = jax.random.normal(jax.random.PRNGKey(0), (8, 64))
   layer = A.AdaptedDense(64, _spec('domora', rank=4, mora_rank=16, mora_dropout=0.5))
-  params = layer.init(jax.random.PRNGKey(1), x)['params']
   rngs = {'dropout': jax.random.PRNGKey(3)}
+  train = jax.jit(lambda p: layer.apply({'params': p}, x, train=True, rngs=rngs))
+  evaluate = jax.jit(lambda p: layer.apply({'params': p}, x))
+  params = _init(layer, x)
   # M = 0: dropout on the MoRA input cannot change the output.
-  np.testing.assert_array_equal(layer.apply({'params': params}, x, train=True, rngs=rngs),
-                                layer.apply({'params': params}, x))
-  params = _randomize(params, jax.random.PRNGKey(2))
-  eval_y = layer.apply({'params': params}, x)
-  train_y = layer.apply({'params': params}, x, train=True, rngs=rngs)
-  assert float(jnp.abs(train_y - eval_y).max()) > 1e-4
-  np.testing.assert_array_equal(
-      train_y, layer.apply({'params': params}, x, train=True, rngs=rngs))
+  np.testing.assert_array_equal(train(params), evaluate(params))
+  params = _randomize(params, 2)
+  assert float(jnp.abs(train(params) - evaluate(params)).max()) > 1e-4
+  no_mora = {**params, 'adapter': {**params['adapter'], 'mora_m': jnp.zeros((16, 16))}}
+  np.testing.assert_array_equal(train(no_mora), evaluate(no_mora))
 
 
 def test_bfloat16_compute_keeps_float32_params():
   x = jnp.ones((2, 32))
   layer = A.AdaptedDense(16, _spec('domora', rank=4, mora_rank=8), dtype=jnp.bfloat16)
-  variables = layer.init(jax.random.PRNGKey(0), x)
-  assert all(v.dtype == jnp.float32 for v in jax.tree_util.tree_leaves(variables))
-  assert layer.apply(variables, x).dtype == jnp.bfloat16
+  params = _init(layer, x)
+  assert all(v.dtype == jnp.float32 for v in jax.tree_util.tree_leaves(params))
+  assert _apply(layer, params, x).dtype == jnp.bfloat16
 
 
 def test_block_specs_ranks_and_rules():
@@ -269,6 +277,13 @@ def test_convert_adapter_state_layouts_and_errors():
                                   'l.lora_A.weight': np.eye(2, dtype=np.float32)}, 'l', 'q')
   assert set(mora) == {'q/kernel', 'q/bias', 'q/adapter/mora_m'}
   assert A.adapter_param_paths(mora) == ('q/adapter/mora_m',)
+  g = np.linalg.norm(w, axis=1, keepdims=True) + 0.5
+  lora_a, lora_b = np.ones((2, 4), np.float32), np.zeros((6, 2), np.float32)
+  dora = A.convert_adapter_state({'l.weight_m': g, 'l.weight_v': w, 'l.bias': b,
+                                  'l.lora_A': lora_a, 'l.lora_B': lora_b}, 'l', 'q')
+  np.testing.assert_allclose(dora['q/adapter/magnitude_delta'], 0.5, rtol=1e-6)
+  assert dora['q/adapter/lora_a'].shape == (4, 2) and dora['q/adapter/lora_b'].shape == (2, 6)
+  np.testing.assert_array_equal(dora['q/adapter/bias_delta'], 0.0)
   with pytest.raises(CheckpointError, match=r"l: unrecognised .*'lora_down'"):
     A.convert_adapter_state({'l.weight': w, 'l.lora_down': w}, 'l', 'q')
   with pytest.raises(CheckpointError, match='no keys under'):

@@ -59,7 +59,8 @@ def test_frames_depth_and_pose_agree_geometrically(root):
   def warp_error(source_from_target):
     moved = points @ source_from_target[:3, :3].T + source_from_target[:3, 3]
     proj = moved @ k.T
-    uv = (proj[:, :2] / proj[:, 2:]).reshape(256, 320, 2).astype(np.float32)
+    with np.errstate(divide='ignore', invalid='ignore'):  # invalid GT pixels have depth 0
+      uv = (proj[:, :2] / proj[:, 2:]).reshape(256, 320, 2).astype(np.float32)
     warped = cv2.remap(source, uv[..., 0], uv[..., 1], cv2.INTER_LINEAR)
     inside = ((depth > 0) & (uv[..., 0] > 2) & (uv[..., 0] < 317) & (uv[..., 1] > 2)
               & (uv[..., 1] < 253))

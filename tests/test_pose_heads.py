@@ -35,7 +35,8 @@ def test_head_matches_torch(kind, rng):
   ours = np.asarray(head.apply({'params': params}, tokens, GRID))
   np.testing.assert_allclose(ours, ref, atol=2e-5, rtol=0)
   rotation = ours[:, :3, :3]
-  np.testing.assert_allclose(rotation @ rotation.transpose(0, 2, 1), np.broadcast_to(np.eye(3), rotation.shape), atol=1e-5)
+  np.testing.assert_allclose(rotation @ rotation.transpose(0, 2, 1),
+                             np.broadcast_to(np.eye(3), rotation.shape), atol=1e-5)
   np.testing.assert_allclose(ours[:, 3], np.broadcast_to([0, 0, 0, 1], (2, 4)))
   if kind == 'reloc3rx':
     assert np.max(np.abs(rotation - np.eye(3))) > 1e-3  # a real rotation was exercised
@@ -44,7 +45,8 @@ def test_head_matches_torch(kind, rng):
 def test_head_param_count_and_fresh_init():
   """9,196,556 parameters for the 9-D head (models.md §B.1); reloc3rx uses torch's init."""
   tokens = jnp.zeros((1, 20, 768))
-  shapes = jax.eval_shape(lambda k: PoseHead('reloc3r').init(k, tokens, GRID), jax.random.PRNGKey(0))
+  shapes = jax.eval_shape(lambda k: PoseHead('reloc3r').init(k, tokens, GRID),
+                          jax.random.PRNGKey(0))
   assert sum(x.size for x in jax.tree.leaves(shapes)) == 9_196_556
   fresh = jax.jit(lambda k: PoseHead('reloc3rx').init(k, tokens, GRID))(jax.random.PRNGKey(0))
   fresh = fresh['params']
@@ -62,7 +64,8 @@ def test_svd_orthogonalize_matches_torch_and_is_proper(rng):
   ref = torch_svd_orthogonalize(torch.from_numpy(m)).numpy()
   np.testing.assert_allclose(ours, ref, atol=2e-5)
   np.testing.assert_allclose(np.linalg.det(ours), 1.0, atol=1e-5)
-  np.testing.assert_allclose(ours @ ours.transpose(0, 2, 1), np.broadcast_to(np.eye(3), ours.shape), atol=1e-5)
+  np.testing.assert_allclose(ours @ ours.transpose(0, 2, 1),
+                             np.broadcast_to(np.eye(3), ours.shape), atol=1e-5)
   reflection = np.diag([1.0, 1.0, -1.0]).astype(np.float32)
   assert np.linalg.det(np.asarray(svd_orthogonalize(reflection[None])))[0] == pytest.approx(1.0)
   rot = Rotation.random(4, random_state=0).as_matrix().astype(np.float32)
@@ -85,12 +88,14 @@ def test_rodrigues_closed_form_and_scipy(scale, rng):
   ours = np.asarray(geometry.rodrigues(jnp.asarray(v)))
   np.testing.assert_allclose(ours, _closed_form(v.astype(np.float64)), atol=1e-6)
   # scipy is exact at any angle; the 1e-7 eps costs at most ~|v|·1e-7/(|v|+1e-7) near zero.
-  np.testing.assert_allclose(ours, Rotation.from_rotvec(v.astype(np.float64)).as_matrix(), atol=2e-6)
+  scipy_rotation = Rotation.from_rotvec(v.astype(np.float64)).as_matrix()
+  np.testing.assert_allclose(ours, scipy_rotation, atol=2e-6)
 
 
 def test_reloc3rx_pose_composition(rng):
   """T = [R | t] = Trans(t)·R with both network outputs scaled by 0.001."""
   v, t = rng.standard_normal((5, 3)), rng.standard_normal((5, 3))
-  pose = np.asarray(geometry.pose_from_axis_angle(jnp.asarray(v, jnp.float32), jnp.asarray(t, jnp.float32)))
+  pose = np.asarray(geometry.pose_from_axis_angle(jnp.asarray(v, jnp.float32),
+                                                  jnp.asarray(t, jnp.float32)))
   np.testing.assert_allclose(pose[:, :3, :3], Rotation.from_rotvec(v).as_matrix(), atol=2e-6)
   np.testing.assert_allclose(pose[:, :3, 3], t, atol=1e-6)

@@ -103,7 +103,9 @@ def test_reloc3rx_keeps_fresh_head(tiny, tmp_path):
   assert head['fc_rot']['kernel'].shape == (32, 3)
   assert not np.allclose(head['proj']['kernel'], sd['pose_head.proj.weight'].T)
   out = _check_outputs(model, variables, views, ref, with_pose=False)
-  np.testing.assert_allclose(np.asarray(out['pose'])[:, :3, :3], np.broadcast_to(np.eye(3), (2, 3, 3)), atol=0.05)
+  # A fresh reloc3rx head scales its outputs by 0.001: near-identity rotations.
+  np.testing.assert_allclose(np.asarray(out['pose'])[:, :3, :3],
+                             np.broadcast_to(np.eye(3), (2, 3, 3)), atol=0.05)
 
 
 def test_errors_name_the_keys(tiny, tmp_path):

@@ -40,7 +40,8 @@ def test_jit_preprocess_matches_torch_bicubic(rng):
 
 def _smooth_frames(rng, n=2):
   coarse = rng.uniform(0, 1, (n, 16, 20, 3)).astype(np.float32)
-  return np.stack([cv2.resize(c, (320, 256), interpolation=cv2.INTER_CUBIC) for c in coarse]).clip(0, 1)
+  frames = [cv2.resize(c, (320, 256), interpolation=cv2.INTER_CUBIC) for c in coarse]
+  return np.stack(frames).clip(0, 1)
 
 
 def test_host_path_is_the_reference_pil_pipeline(rng):

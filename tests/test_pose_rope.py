@@ -8,7 +8,7 @@ from tests.pose_torch_reference import mini_dust3r_module
 
 
 def _rope_formula(x: np.ndarray, pos: np.ndarray, base: float = 100.0) -> np.ndarray:
-  """Element by element: half h ∈ {y, x}; pairs (k, k + D/4) rotate by pos_h · base^(−k/(D/4))."""
+  """Element-wise: half h ∈ {y, x}; pairs (k, k + D/4) rotate by pos_h · base^(−k/(D/4))."""
   out = np.empty_like(x, dtype=np.float64)
   quarter = x.shape[-1] // 4
   for half, coord in enumerate((pos[:, 0], pos[:, 1])):

@@ -31,7 +31,7 @@ def patch_positions(grid_h: int, grid_w: int) -> np.ndarray:
 
 
 def _rope_1d(x: jnp.ndarray, pos: jnp.ndarray, base: float) -> jnp.ndarray:
-  """Rotate-half RoPE on the last axis of ``x [B, N, H, D]`` at integer positions ``pos [B|1, N]``."""
+  """Rotate-half RoPE on the last axis of ``x [B, N, H, D]`` at positions ``pos [B|1, N]``."""
   dim = x.shape[-1]
   # inv_freq_k = 1 / base^(2k / dim), computed in float32 as croco's pos_embed.RoPE2D does.
   inv_freq = 1.0 / (base ** (np.arange(0, dim, 2, dtype=np.float32) / np.float32(dim)))
@@ -83,7 +83,8 @@ class Attention(nn.Module):
   @nn.compact
   def __call__(self, x: jnp.ndarray, positions: jnp.ndarray, train: bool = False) -> jnp.ndarray:
     width = x.shape[-1]
-    qkv = AdaptedDense(3 * width, adapter=self.adapter, dtype=self.dtype, name='qkv')(x, train=train)
+    qkv = AdaptedDense(3 * width, adapter=self.adapter, dtype=self.dtype, name='qkv')(
+        x, train=train)
     q, k, v = jnp.split(qkv, 3, axis=-1)
     q, k, v = (_split_heads(t, self.num_heads) for t in (q, k, v))
     q = rope_2d(q, positions, self.rope_base)
@@ -142,7 +143,8 @@ class EncoderBlock(nn.Module):
     width = x.shape[-1]
     x = x + Attention(self.num_heads, self.adapter, self.rope_base, self.dtype, name='attn')(
         _norm(self.dtype, 'norm1')(x), positions, train)
-    return x + Mlp(int(width * self.mlp_ratio), self.dtype, name='mlp')(_norm(self.dtype, 'norm2')(x))
+    mlp = Mlp(int(width * self.mlp_ratio), self.dtype, name='mlp')
+    return x + mlp(_norm(self.dtype, 'norm2')(x))
 
 
 class DecoderBlock(nn.Module):
@@ -162,4 +164,5 @@ class DecoderBlock(nn.Module):
     memory = _norm(self.dtype, 'norm_y')(memory)
     x = x + CrossAttention(self.num_heads, self.rope_base, self.dtype, name='cross_attn')(
         _norm(self.dtype, 'norm2')(x), memory, positions, memory_positions)
-    return x + Mlp(int(width * self.mlp_ratio), self.dtype, name='mlp')(_norm(self.dtype, 'norm3')(x))
+    mlp = Mlp(int(width * self.mlp_ratio), self.dtype, name='mlp')
+    return x + mlp(_norm(self.dtype, 'norm3')(x))

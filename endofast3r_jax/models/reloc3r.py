@@ -2,7 +2,8 @@
 
 ``Reloc3r()(view1, view2)`` takes two NHWC views in [-1, 1] of the same size (multiples of 16)
 and returns ``{'pose': T [B, 4, 4], 'tokens': (dec1_last, dec2_last)}`` where T maps view-2
-camera coordinates into view-1 camera coordinates (T_{2→1} = inv(c2w₁)·c2w₂, models.md §B.5).
+camera coordinates into view-1 camera coordinates (T_{2→1} = inv(c2w₁)·c2w₂, models.md
+§B.5).
 Heads:
 - ``reloc3r``: the original head (9-D rotation, SVD orthogonalisation with det +1);
 - ``reloc3rx``: Endo-FASt3r's head (axis-angle and translation, both ×0.001, Rodrigues;
@@ -90,8 +91,8 @@ class ResConvBlock(nn.Module):
 class PoseHead(nn.Module):
   """marepo/Reloc3r pose regression head on the final decoder tokens of one view.
 
-  proj → patch grid → 2 ResConvBlocks → mean over tokens → more_mlps → fc_t, fc_rot. Runs in
-  float32 whatever the backbone dtype (the reference disables autocast for the head).
+  proj → patch grid → 2 ResConvBlocks → mean over tokens → more_mlps → fc_t, fc_rot.
+  Runs in float32 whatever the backbone dtype (the reference disables autocast for the head).
   """
   kind: str = 'reloc3r'
   width: int = 1024  # 4·patch²
@@ -197,7 +198,7 @@ class Reloc3r(nn.Module):
 
   def decode(self, feat1: jnp.ndarray, feat2: jnp.ndarray, positions: np.ndarray,
              train: bool = False) -> tuple[jnp.ndarray, jnp.ndarray]:
-    """The symmetric decoder: layer l maps (f1, f2) → (blk(f1, f2), blk(f2, f1)), shared weights."""
+    """Symmetric decoder, shared weights: layer l maps (f1, f2) → (blk(f1, f2), blk(f2, f1))."""
     block = (nn.remat(croco.DecoderBlock, static_argnums=(5,)) if self.remat
              else croco.DecoderBlock)
     embed = nn.Dense(self.dec_width, dtype=self.dtype, kernel_init=croco.dense_kernel_init,
@@ -245,8 +246,9 @@ def pose_model_from_config(pose_cfg: Any, dtype: jnp.dtype = jnp.float32,
 
 
 # ------------------------------------------------------------------ preprocessing
-def reloc3r_input_geometry(height: int, width: int, size: int = 512,
-                           square_ok: bool = False) -> tuple[tuple[int, int], tuple[int, int, int, int]]:
+def reloc3r_input_geometry(
+    height: int, width: int, size: int = 512,
+    square_ok: bool = False) -> tuple[tuple[int, int], tuple[int, int, int, int]]:
   """Reloc3r's resize-then-crop rule (``load_images`` / Endo-FASt3r ``prepare_images``).
 
   Returns ``((resized_h, resized_w), (top, left, crop_h, crop_w))``. size 224: short side to

@@ -1,0 +1,128 @@
+r"""Train-step cost at the paper's full configuration, on whatever device is present.
+
+    python benchmarks/train_step.py [--steps 3] [--batch 4] [--config configs/scared.py]
+
+Batch 4 of 256x320 frames (F = 3), Depth Anything V2 Small + DoMoRA, Reloc3r-512 (ViT-L
+encoder, ViT-B decoder at 400x512) + DoMoRA with the Reloc3rX head, the AF-SfMLearner flow
+nets, random weights. Reports the compile time, the median step time, the peak device memory
+(where the backend reports it), the FLOPs of one step from XLA's cost analysis and the
+achieved FLOP/s against a float32 matmul peak measured in the same run. Slow on CPU: lower
+``--steps``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import jax  # pylint: disable=g-import-not-at-top,wrong-import-position
+import jax.numpy as jnp  # pylint: disable=wrong-import-position
+import numpy as np  # pylint: disable=wrong-import-position
+
+from configs import scared  # pylint: disable=wrong-import-position
+from endofast3r_jax.training import loop  # pylint: disable=wrong-import-position
+from endofast3r_jax.training import optim  # pylint: disable=wrong-import-position
+from endofast3r_jax.training import state as state_lib  # pylint: disable=wrong-import-position
+from endofast3r_jax.training import step as step_lib  # pylint: disable=wrong-import-position
+
+
+def matmul_peak(n: int, repeats: int = 5) -> float:
+  """Achieved float32 FLOP/s of an n x n matmul on the default device (best of ``repeats``)."""
+  a = jnp.ones((n, n), jnp.float32)
+  f = jax.jit(lambda x: x @ x)
+  f(a).block_until_ready()
+  best = float('inf')
+  for _ in range(repeats):
+    t = time.perf_counter()
+    f(a).block_until_ready()
+    best = min(best, time.perf_counter() - t)
+  return 2 * n**3 / best
+
+
+def synthetic_batch(config, batch: int) -> dict[str, np.ndarray]:
+  rng = np.random.default_rng(0)
+  h, w, f = config.data.height, config.data.width, len(config.data.frame_ids)
+  frames = rng.uniform(size=(batch, f, h, w, 3)).astype(np.float32)
+  K = np.array([[0.82 * w, 0, 0.5 * w], [0, 1.02 * h, 0.5 * h], [0, 0, 1]], np.float32)
+  K = np.tile(K, (batch, 1, 1))
+  return {'frames': frames, 'frames_aug': frames, 'K': K, 'K_inv': np.linalg.inv(K)}
+
+
+def main() -> None:
+  parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+  parser.add_argument('--steps', type=int, default=3, help='timed steps after the first (3)')
+  parser.add_argument('--batch', type=int, default=4, help='global batch (4, the paper)')
+  parser.add_argument('--matmul', type=int, default=4096, help='peak matmul size (4096)')
+  parser.add_argument('--bf16', action='store_true', help='bfloat16 frozen-backbone compute')
+  parser.add_argument('--remat', action='store_true', help='rematerialise frozen blocks')
+  args = parser.parse_args()
+  print('command:', ' '.join([os.path.basename(sys.executable)] + sys.argv))
+
+  config = scared.get_config()
+  config.optim.batch_size = args.batch
+  config.precision.backbone_dtype = 'bfloat16' if args.bf16 else 'float32'
+  config.precision.remat = args.remat
+  from endofast3r_jax import objective  # pylint: disable=g-import-not-at-top
+  from endofast3r_jax.models import endofast3r  # pylint: disable=g-import-not-at-top
+  model = endofast3r.build_model(config)
+  task = loop.Task(
+      init_variables=lambda rng: endofast3r.init_variables(model, rng, config),
+      load_pretrained=lambda v: v,
+      flow_loss=lambda *a: objective.flow_phase_loss(*a, model=model, loss_cfg=config.loss),
+      main_loss=lambda *a: objective.main_phase_loss(*a, model=model, loss_cfg=config.loss),
+      predict_depth=None, train_batches=None, eval_batches=None, steps_per_epoch=1279,
+      patterns=optim.phase_patterns(config))
+
+  mesh = step_lib.DataParallel.create()
+  mesh.check_batch_size(args.batch)
+  rng = jax.random.PRNGKey(0)
+  abstract_vars = jax.eval_shape(task.init_variables, rng)
+  phases = loop.build_phases(task, abstract_vars['params'], config.optim)
+  variables = jax.jit(task.init_variables, out_shardings=mesh.replicated)(rng)
+  state = jax.jit(lambda v: state_lib.create(v, {p.name: p.tx for p in phases}, rng),
+                  out_shardings=mesh.replicated)(variables)
+  del variables
+  schedule = optim.schedule_from_config(config.optim, task.steps_per_epoch)
+  step_fn = mesh.jit_step(step_lib.make_train_step(phases, schedule))
+  batch = mesh.shard_batch(synthetic_batch(config, args.batch))
+
+  t = time.perf_counter()
+  compiled = step_fn.lower(state, batch).compile()
+  compile_s = time.perf_counter() - t
+  cost = compiled.cost_analysis()
+  cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+  flops = float(cost.get('flops', float('nan')))
+
+  state, metrics, _ = compiled(state, batch)
+  jax.block_until_ready(metrics)
+  times = []
+  for _ in range(args.steps):
+    t = time.perf_counter()
+    state, metrics, _ = compiled(state, batch)
+    jax.block_until_ready(metrics)
+    times.append(time.perf_counter() - t)
+  step_s = statistics.median(times)
+  peak = matmul_peak(args.matmul)
+  mem = jax.devices()[0].memory_stats() or {}
+  result = {
+      'device': f'{jax.device_count()} x {jax.devices()[0].device_kind}',
+      'batch': args.batch, 'backbone_dtype': config.precision.backbone_dtype,
+      'remat': config.precision.remat, 'compile_s': round(compile_s, 1),
+      'step_s_median': round(step_s, 3), 'steps_timed': args.steps,
+      'peak_memory_gib': (round(mem['peak_bytes_in_use'] / 2**30, 2)
+                          if 'peak_bytes_in_use' in mem else None),
+      'flops_per_step': flops, 'achieved_flops_per_s': flops / step_s,
+      'matmul_peak_flops_per_s': peak, 'fraction_of_matmul_peak': flops / step_s / peak,
+      'main_loss': float(metrics['main/loss']), 'flow_loss': float(metrics['flow/loss']),
+  }
+  print(json.dumps(result, indent=1))
+
+
+if __name__ == '__main__':
+  main()

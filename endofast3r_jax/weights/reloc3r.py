@@ -28,6 +28,7 @@ from endofast3r_jax.models.reloc3r import HEADS, Reloc3r
 from endofast3r_jax.weights import common
 from endofast3r_jax.weights.errors import CheckpointError
 
+_log = logging.getLogger(__name__)
 _LIST_INDEX = re.compile(r'(enc_blocks|dec_blocks|res_conv|more_mlps)\.(\d+)(?=\.|$)')
 _HEAD_PREFIXES = ('pose_head.', 'head.')
 
@@ -123,7 +124,7 @@ def reloc3r_variables_from_state_dict(model: Reloc3r, sd: Mapping[str, np.ndarra
   if model.head == 'reloc3rx':
     dropped = [k for k in converted if k.startswith('head/')]
     if dropped:
-      logging.info('%s: reloc3rx discards the checkpoint pose head (%d arrays) and keeps a fresh '
+      _log.info('%s: reloc3rx discards the checkpoint pose head (%d arrays) and keeps a fresh '
                    'one, as Endo-FASt3r does', source, len(dropped))
     converted = {k: v for k, v in converted.items() if not k.startswith('head/')}
 
@@ -133,7 +134,7 @@ def reloc3r_variables_from_state_dict(model: Reloc3r, sd: Mapping[str, np.ndarra
   if not strict:
     unexpected = sorted(k for k in converted if k not in flat_shapes)
     if unexpected:
-      logging.warning('%s: ignoring %d unexpected keys: %s', source, len(unexpected),
+      _log.warning('%s: ignoring %d unexpected keys: %s', source, len(unexpected),
                       ', '.join(unexpected))
       converted = {k: v for k, v in converted.items() if k in flat_shapes}
 

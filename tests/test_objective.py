@@ -1,0 +1,207 @@
+"""The two phase objectives: one compile, finite gradients, which networks each phase trains,
+BatchNorm bookkeeping, and that the true depth and pose score better than a wrong pose.
+
+Depth and pose are tiny stand-ins with the real call signatures (the flow nets are the real
+ResNet-18 ones); the demo-config run with the real depth and pose networks is marked slow.
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from configs import default
+from endofast3r_jax import geometry, objective
+from endofast3r_jax.models.endofast3r import EndoFASt3r, build_model, init_variables
+from endofast3r_jax.models.flow import FlowNet
+
+
+class TinyDepth(nn.Module):
+  """4 sigmoid disparities from a 3x3 conv; ``fixed`` (if given) is scale 0's disparity."""
+
+  @nn.compact
+  def __call__(self, x, train: bool = False):
+    logits = nn.Conv(1, (3, 3))(x)
+    h, w = x.shape[1:3]
+    return tuple(jax.image.resize(nn.sigmoid(logits), (x.shape[0], h // 2**s, w // 2**s, 1),
+                                  'linear') for s in range(4))
+
+
+class TinyPose(nn.Module):
+  """pose = pose_from_axis_angle(mean features) · base (base: a fixed true pose, or I)."""
+  base: tuple = ()
+
+  @nn.compact
+  def __call__(self, view1, view2, train: bool = False):
+    feats = jnp.concatenate([view1, view2], -1).mean(axis=(1, 2))
+    out = 1e-3 * nn.Dense(6, kernel_init=nn.initializers.zeros)(feats)
+    T = geometry.pose_from_axis_angle(out[:, :3], out[:, 3:])
+    base = jnp.asarray(self.base, jnp.float32) if self.base else jnp.eye(4)
+    return {'pose': T @ base, 'tokens': ()}
+
+
+def _model(base=()) -> EndoFASt3r:
+  return EndoFASt3r(depth=TinyDepth(), pose=TinyPose(base), optical_flow=FlowNet('optical_flow'),
+                    appearance_flow=FlowNet('appearance_flow'))
+
+
+def _batch(rng, b, h, w) -> dict:
+  frames = rng.random((b, 3, h, w, 3), dtype=np.float32)
+  K = np.array([[0.82 * w, 0, 0.5 * w], [0, 1.02 * h, 0.5 * h], [0, 0, 1]], np.float32)
+  return {'frames': frames, 'frames_aug': frames, 'K': np.stack([K] * b),
+          'K_inv': np.stack([np.linalg.inv(K)] * b)}
+
+
+def _grad_fn(phase, model, loss_cfg, counter):
+  def loss(params, batch_stats, batch, rng):
+    counter.append(1)  # runs at trace time only
+    return phase(params, batch_stats, batch, rng, model=model, loss_cfg=loss_cfg)
+  return jax.jit(jax.value_and_grad(loss, has_aux=True))
+
+
+def _norms(tree) -> dict[str, float]:
+  return {k: float(jnp.sqrt(sum(jnp.sum(x**2) for x in jax.tree_util.tree_leaves(v))))
+          for k, v in tree.items()}
+
+
+def _changed(a, b) -> bool:
+  return any(bool(jnp.any(x != y)) for x, y in zip(jax.tree_util.tree_leaves(a),
+                                                   jax.tree_util.tree_leaves(b)))
+
+
+def _run_phases(rng, b, h, w):
+  config = default.get_config()
+  config.data.height, config.data.width = h, w
+  model = _model()
+  variables = init_variables(model, jax.random.PRNGKey(0), config)
+  params, stats = variables['params'], variables['batch_stats']
+  results = {}
+  for name, phase in (('flow', objective.flow_phase_loss), ('main', objective.main_phase_loss)):
+    traces = []
+    fn = _grad_fn(phase, model, config.loss, traces)
+    (loss, aux), grads = fn(params, stats, _batch(rng, b, h, w), jax.random.PRNGKey(1))
+    (loss2, _), _ = fn(params, stats, _batch(rng, b, h, w), jax.random.PRNGKey(2))
+    results[name] = (loss, loss2, aux, grads, len(traces))
+  return stats, results
+
+
+def _check_phases(stats, results):
+  for name, (loss, loss2, aux, grads, traces) in results.items():
+    assert traces == 1, f'{name} phase traced {traces} times'
+    assert np.isfinite(float(loss)) and np.isfinite(float(loss2)) and float(loss) != float(loss2)
+    assert all(np.isfinite(np.asarray(g)).all() for g in jax.tree_util.tree_leaves(grads))
+    assert all(np.isfinite(float(v)) for v in aux['metrics'].values())
+  flow_grads = _norms(results['flow'][3])
+  assert flow_grads['optical_flow'] > 0
+  assert flow_grads['depth'] == flow_grads['pose'] == flow_grads['appearance_flow'] == 0.0
+  main_grads = _norms(results['main'][3])
+  assert main_grads['optical_flow'] == 0.0
+  assert min(main_grads['depth'], main_grads['pose'], main_grads['appearance_flow']) > 0
+  flow_stats = results['flow'][2]['batch_stats']
+  main_stats = results['main'][2]['batch_stats']
+  assert _changed(flow_stats['optical_flow'], stats['optical_flow'])
+  assert not _changed(flow_stats['appearance_flow'], stats['appearance_flow'])
+  assert _changed(main_stats['appearance_flow'], stats['appearance_flow'])
+  assert not _changed(main_stats['optical_flow'], stats['optical_flow'])
+  main_metrics = results['main'][2]['metrics']
+  for term in ('reprojection', 'transform_constraint', 'transform_smoothness',
+               'disparity_smoothness'):
+    assert term in main_metrics
+
+
+def test_phases_compile_once_with_finite_grads_and_train_the_right_networks(rng):
+  stats, results = _run_phases(rng, 2, 96, 128)
+  _check_phases(stats, results)
+
+
+@pytest.mark.slow
+def test_phases_at_batch_4_256x320(rng):
+  stats, results = _run_phases(rng, 4, 256, 320)
+  _check_phases(stats, results)
+
+
+def _plane_scene(h, w):
+  """Target and source frames of a textured slanted plane, the true target depth and T."""
+  K = np.array([[0.82 * w, 0, 0.5 * w], [0, 1.02 * h, 0.5 * h], [0, 0, 1]])
+  K_inv = np.linalg.inv(K)
+  normal = np.array([0.1, -0.05, 1.0]) / np.linalg.norm([0.1, -0.05, 1.0])
+  angle, t = np.array([0.0, 0.01, 0.0]), np.array([0.4, 0.0, 0.1])
+  R = np.asarray(geometry.rodrigues(angle[None]))[0].astype(np.float64)
+  grid = np.asarray(geometry.pixel_grid(h, w), np.float64)
+  rays = np.concatenate([grid, np.ones((h, w, 1))], -1) @ K_inv.T
+
+  def texture(p):
+    return np.stack([0.5 + 0.25 * np.sin(1.3 * p[..., 0] + c) * np.cos(1.1 * p[..., 1] - c)
+                     for c in (0.0, 0.7, 1.4)], -1)
+
+  depth = 10.0 / (rays @ normal)
+  target = texture(rays * depth[..., None])
+  normal_s = R @ normal
+  depth_s = (10.0 + normal_s @ t) / (rays @ normal_s)
+  source = texture(((rays * depth_s[..., None]) - t) @ R)
+  T = np.eye(4)
+  T[:3, :3], T[:3, 3] = R, t
+  return target, source, depth, T, K, K_inv
+
+
+def test_true_depth_and_pose_beat_a_wrong_pose():
+  """Main-phase photometric term with zero flow and appearance nets: the true geometry scores
+  far better than the same depth with a wrong translation."""
+  h, w = 96, 128
+  target, source, depth, T, K, K_inv = _plane_scene(h, w)
+  frames = np.stack([target, source, source], 0)[None].astype(np.float32)
+  batch = {'frames': frames, 'frames_aug': frames, 'K': K[None].astype(np.float32),
+           'K_inv': K_inv[None].astype(np.float32)}
+  disp = (1 / depth - 1 / 150.0) / (1 / 0.1 - 1 / 150.0)
+
+  class TrueDepth(nn.Module):
+    @nn.compact
+    def __call__(self, x, train: bool = False):
+      scale = self.param('scale', nn.initializers.ones, ())
+      d = jnp.asarray(disp, jnp.float32)[None, ..., None] * scale
+      return tuple(jax.image.resize(d, (1, h // 2**s, w // 2**s, 1), 'linear') for s in range(4))
+
+  config = default.get_config()
+  config.data.height, config.data.width = h, w
+  scores = {}
+  for label, pose in (('true', T), ('wrong', T @ np.diag([1, 1, 1, 1.0]) + np.array(
+      [[0, 0, 0, 0.6], [0, 0, 0, -0.4], [0, 0, 0, 0], [0, 0, 0, 0]]))):
+    model = EndoFASt3r(depth=TrueDepth(), pose=TinyPose(tuple(map(tuple, pose))),
+                       optical_flow=FlowNet('optical_flow'),
+                       appearance_flow=FlowNet('appearance_flow'))
+    variables = init_variables(model, jax.random.PRNGKey(0), config)
+    zero = lambda tree: jax.tree_util.tree_map(jnp.zeros_like, tree)
+    params = dict(variables['params'])
+    params['optical_flow'] = zero(params['optical_flow'])  # zero flow: registration = source
+    params['appearance_flow'] = zero(params['appearance_flow'])  # tanh(0): refined = target
+    _, aux = jax.jit(lambda p, s, b: objective.main_phase_loss(
+        p, s, b, jax.random.PRNGKey(0), model=model, loss_cfg=config.loss))(
+            params, variables['batch_stats'], batch)
+    scores[label] = float(aux['metrics']['reprojection'])
+    if label == 'true':
+      warped = np.asarray(aux['outputs']['warped0'])[0]
+      interior = np.s_[8:-8, 8:-24]
+      assert np.abs(warped - target)[interior].mean() < 5e-3
+  assert scores['true'] < 0.5 * scores['wrong']
+
+
+@pytest.mark.slow
+def test_demo_config_end_to_end(rng):
+  from configs import demo
+  config = demo.get_config()
+  model = build_model(config)
+  variables = init_variables(model, jax.random.PRNGKey(0), config)
+  batch = _batch(rng, 2, config.data.height, config.data.width)
+  for phase in (objective.flow_phase_loss, objective.main_phase_loss):
+    traces = []
+    (loss, _), grads = _grad_fn(phase, model, config.loss, traces)(
+        variables['params'], variables['batch_stats'], batch, jax.random.PRNGKey(1))
+    assert np.isfinite(float(loss))
+    assert all(np.isfinite(np.asarray(g)).all() for g in jax.tree_util.tree_leaves(grads))
+  disp0 = objective.predict_depth(variables, batch['frames'][:, 0], model=model)
+  assert disp0.shape == (2, config.data.height, config.data.width, 1)
+  T = objective.predict_pose(variables, batch['frames'][:, 1], batch['frames'][:, 0], model=model)
+  assert T.shape == (2, 4, 4)

@@ -36,9 +36,9 @@ def test_scared_counts_match_the_paper_and_the_reference():
   assert stats['depth_adapter'] == 205_280  # endofast3r_reference.md §2.3
   assert stats['pose_adapter'] == 1_945_828
   # Neck + head (2,728,513 in HF, minus the never-used refinenet4 unit 73,856) + adapters.
-  assert stats['depth_trainable'] == 2_859_937
-  assert stats['depth_trainable_reference'] == 2_933_793  # the paper's 2.93 M
-  assert round(100 * stats['depth_trainable_reference'] / stats['depth_total_reference'], 1) == 11.7
+  assert stats['depth_trainable_created'] == 2_859_937
+  assert stats['depth_trainable'] == 2_933_793  # the paper's 2.93 M
+  assert round(100 * stats['depth_trainable'] / stats['depth_total'], 1) == 11.7
   # Pose: adapters + patch_embed (787,456) + dec_norm (1,536) + the Reloc3rX head.
   flat = {partition.path_str(p): x for p, x in
           jax.tree_util.tree_flatten_with_path(params['pose'])[0]}
@@ -68,7 +68,7 @@ def test_ablation_counts(module):
   assert stats['pose_adapter'] == (
       _adapter_formula(kind, 1024, 3072, POSE_ENCODER_RANKS, 1)
       + _adapter_formula(kind, 768, 2304, POSE_DECODER_RANKS, 1))
-  assert stats['depth_trainable'] == stats['depth_adapter'] + 2_654_657  # neck + head
+  assert stats['depth_trainable_created'] == stats['depth_adapter'] + 2_654_657  # neck + head
 
 
 def _random_params(model, x, seed):

@@ -102,14 +102,16 @@ def test_parameter_summary_counts_table_and_json():
   table, stats = summary.parameter_summary(_tree(), PATTERNS)
   json.dumps(stats)
   # depth: query 12 + 3 + adapter 8 + 6, pos_embed 20, two 3x3 2->2 convs 2 x 38, conv3 6.
-  assert (stats['depth_total'], stats['depth_trainable'], stats['depth_adapter']) == (
-      12 + 3 + 14 + 20 + 76 + 6, 14 + 76 + 6, 14)
+  assert (stats['depth_total_created'], stats['depth_trainable_created'],
+          stats['depth_adapter']) == (12 + 3 + 14 + 20 + 76 + 6, 14 + 76 + 6, 14)
   assert (stats['pose_total'], stats['pose_trainable'], stats['pose_adapter']) == (
       84 + 147 + 21 + 36 + 63 + 56 + 8 + 24, 84 + 36 + 8 + 24, 36)
   assert stats['optical_flow_trainable'] == stats['optical_flow_total'] == 25
-  assert stats['trainable'] == sum(stats[f'{m}_trainable'] for m in summary.MODULES)
-  # The tree has neck/fusion_0/residual_2 but no residual_1: the reference count adds its size.
-  assert stats['depth_trainable_reference'] == stats['depth_trainable'] + 76
+  assert stats['trainable'] == stats['depth_trainable_created'] + sum(
+      stats[f'{m}_trainable'] for m in summary.MODULES if m != 'depth')
+  # The tree has neck/fusion_0/residual_2 but no residual_1: the paper's count adds its size.
+  assert stats['depth_trainable'] == stats['depth_trainable_created'] + 76
+  assert stats['depth_total'] == stats['depth_total_created'] + 76
   assert stats['unmatched_patterns'] == []
   lines = table.splitlines()
   assert lines[0].split() == ['module', 'total', 'trainable', 'adapter', 'trainable', '%']

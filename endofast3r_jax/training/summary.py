@@ -6,9 +6,12 @@ compute is needed) and returns a printable table plus a JSON-able dict:
 
 - ``{module}_total``, ``{module}_trainable``, ``{module}_adapter`` (leaves under ``adapter/``)
   for each top-level module, and ``total``, ``trainable``, ``adapter`` over all of them;
-- ``depth_total_reference`` / ``depth_trainable_reference``: the depth counts plus the
-  checkpoint's unused DPT unit (:func:`unused_checkpoint_params`), the way the paper's Table 1
-  counts (2.93 M trainable, 11.7 %);
+- ``depth_total`` / ``depth_trainable`` count the depth model the way the paper's Table 1 does
+  (2.93 M trainable, 11.7 %): they include the checkpoint's refinenet4 ``resConfUnit1``
+  (:func:`unused_checkpoint_params`), which the reference optimizer holds as trainable but no
+  forward pass uses, so this model does not create it. ``depth_total_created`` /
+  ``depth_trainable_created`` count only the parameters this model creates and updates;
+  ``total`` / ``trainable`` / ``adapter`` sum what is created;
 - ``unmatched_patterns``: trainable patterns that select nothing (usually a config typo).
 """
 
@@ -83,14 +86,16 @@ def parameter_summary(params: Mapping[str, Any],
   notes = []
   if 'depth' in params:
     unused = unused_checkpoint_params(params['depth'])
-    stats['depth_total_reference'] = stats['depth_total'] + unused
-    stats['depth_trainable_reference'] = stats['depth_trainable'] + unused
+    stats['depth_total_created'] = stats['depth_total']
+    stats['depth_trainable_created'] = stats['depth_trainable']
+    stats['depth_total'] += unused
+    stats['depth_trainable'] += unused
     if unused:
-      ref_total, ref_trainable = stats['depth_total_reference'], stats['depth_trainable_reference']
-      notes.append(f'depth as the reference counts it: {ref_trainable:,} trainable of '
-                   f'{ref_total:,} ({100 * ref_trainable / ref_total:.1f} %), incl. {unused:,} in '
-                   'the checkpoint\'s refinenet4 resConfUnit1, which no forward pass uses and '
-                   'this model does not create')
+      notes.append(f'depth as the paper counts it (depth_total/depth_trainable): '
+                   f'{stats["depth_trainable"]:,} trainable of {stats["depth_total"]:,} '
+                   f'({100 * stats["depth_trainable"] / stats["depth_total"]:.1f} %), incl. '
+                   f'{unused:,} in the checkpoint\'s refinenet4 resConfUnit1, which no forward '
+                   'pass uses and this model does not create')
   stats['unmatched_patterns'] = list(partition.unmatched_patterns(params, patterns))
   if stats['unmatched_patterns']:
     notes.append(f'patterns matching no parameter: {stats["unmatched_patterns"]}')
@@ -138,7 +143,7 @@ def ablation_table(config_paths: list[str]) -> str:
     config = module.get_config()
     _, s = parameter_summary(depth_and_pose_shapes(config), config.trainable)
     rows.append(f'| `{path}` | {config.model.depth.adapter.kind} | {s["depth_adapter"]:,} '
-                f'| {s["depth_trainable"]:,} ({s["depth_trainable_reference"]:,}) '
+                f'| {s["depth_trainable_created"]:,} ({s["depth_trainable"]:,}) '
                 f'| {s["pose_adapter"]:,} | {s["pose_trainable"]:,} |')
   return '\n'.join(rows)
 

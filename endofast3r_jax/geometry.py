@@ -21,7 +21,9 @@ def _skew(a: jnp.ndarray) -> jnp.ndarray:
 
 def rodrigues(axis_angle: jnp.ndarray) -> jnp.ndarray:
   """[..., 3] axis-angle -> [..., 3, 3] rotation: R = cos θ I + (1 - cos θ) a aᵀ + sin θ [a]×."""
-  theta = jnp.linalg.norm(axis_angle, axis=-1, keepdims=True)
+  squared = jnp.sum(axis_angle * axis_angle, axis=-1, keepdims=True)
+  # ‖v‖ with torch.norm's zero gradient at v = 0 (jnp.linalg.norm's is NaN there).
+  theta = jnp.where(squared > 0, jnp.sqrt(jnp.where(squared > 0, squared, 1.0)), 0.0)
   axis = axis_angle / (theta + RODRIGUES_EPS)
   cos = jnp.cos(theta)[..., None]
   sin = jnp.sin(theta)[..., None]

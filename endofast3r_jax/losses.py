@@ -127,7 +127,11 @@ def ms_ssim(x: jnp.ndarray, y: jnp.ndarray, data_range: float = 1.0, *,
     values.append(jax.nn.relu(sim if level == len(betas) - 1 else cs))
     if level < len(betas) - 1:
       x, y = _avg_pool2(x), _avg_pool2(y)
-  weighted = jnp.stack(values) ** jnp.asarray(betas, x.dtype)[:, None]
+  stacked = jnp.stack(values)
+  positive = stacked > 0
+  # relu(v)^β with a zero (not NaN: inf · 0) gradient where relu clamps to 0; equal values.
+  safe = jnp.where(positive, stacked, 1.0)
+  weighted = jnp.where(positive, safe ** jnp.asarray(betas, x.dtype)[:, None], 0.0)
   return jnp.prod(weighted, axis=0).mean()
 
 

@@ -190,6 +190,11 @@ def test_rodrigues_pose_and_inverse(rng):
   np.testing.assert_allclose(geometry.rodrigues(np.zeros((1, 3), np.float32)), np.eye(3)[None])
 
 
+def test_rodrigues_gradient_at_zero_is_finite():
+  grad = jax.grad(lambda v: geometry.pose_from_axis_angle(v, jnp.zeros(3)).sum())(jnp.zeros(3))
+  assert np.isfinite(np.asarray(grad)).all()
+
+
 def test_disp_to_depth_range():
   scaled, depth = geometry.disp_to_depth(jnp.array([0.0, 1.0]), 0.1, 150.0)
   np.testing.assert_allclose(depth, [150.0, 0.1], rtol=1e-6)

@@ -1,8 +1,9 @@
 """The two phase objectives: one compile, finite gradients, which networks each phase trains,
 BatchNorm bookkeeping, and that the true depth and pose score better than a wrong pose.
 
-Depth and pose are tiny stand-ins with the real call signatures (the flow nets are the real
-ResNet-18 ones); the demo-config run with the real depth and pose networks is marked slow.
+The default tests use tiny stand-ins with the real call signatures (ResNet-18 flow nets cost
+minutes of CPU compile); the batch-4 256x320 run with the real flow nets and the demo-config
+run with all real networks are marked slow.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from configs import default
 from endofast3r_jax import geometry, objective
 from endofast3r_jax.models.endofast3r import EndoFASt3r, build_model, init_variables
 from endofast3r_jax.models.flow import FlowNet
+from endofast3r_jax.models.resnet import BatchNorm
 
 
 class TinyDepth(nn.Module):
@@ -43,9 +45,29 @@ class TinyPose(nn.Module):
     return {'pose': T @ base, 'tokens': ()}
 
 
-def _model(base=()) -> EndoFASt3r:
-  return EndoFASt3r(depth=TinyDepth(), pose=TinyPose(base), optical_flow=FlowNet('optical_flow'),
-                    appearance_flow=FlowNet('appearance_flow'))
+class TinyFlow(nn.Module):
+  """FlowNet's signature and BatchNorm bookkeeping at a fraction of ResNet-18's compile time."""
+  kind: str
+
+  @nn.compact
+  def __call__(self, source, target, train: bool = False):
+    x = nn.Conv(8, (3, 3), strides=(2, 2))(jnp.concatenate([source, target], -1))
+    x = nn.relu(BatchNorm(name='bn')(x, train))
+    channels = 2 if self.kind == 'optical_flow' else 3
+    outs = []
+    for s in range(4):
+      y = nn.Conv(channels, (3, 3), name=f'head_{s}')(x if s == 0 else nn.avg_pool(
+          x, (2**s, 2**s), (2**s, 2**s)))
+      y = jax.image.resize(y, (y.shape[0], source.shape[1] // 2**s, source.shape[2] // 2**s,
+                               channels), 'linear')
+      outs.append(y if self.kind == 'optical_flow' else jnp.tanh(y))
+    return tuple(outs)
+
+
+def _model(base=(), real_flow: bool = False) -> EndoFASt3r:
+  flow = FlowNet if real_flow else TinyFlow
+  return EndoFASt3r(depth=TinyDepth(), pose=TinyPose(base), optical_flow=flow('optical_flow'),
+                    appearance_flow=flow('appearance_flow'))
 
 
 def _batch(rng, b, h, w) -> dict:
@@ -72,10 +94,10 @@ def _changed(a, b) -> bool:
                                                    jax.tree_util.tree_leaves(b)))
 
 
-def _run_phases(rng, b, h, w):
+def _run_phases(rng, b, h, w, real_flow=False):
   config = default.get_config()
   config.data.height, config.data.width = h, w
-  model = _model()
+  model = _model(real_flow=real_flow)
   variables = init_variables(model, jax.random.PRNGKey(0), config)
   params, stats = variables['params'], variables['batch_stats']
   results = {}
@@ -119,7 +141,7 @@ def test_phases_compile_once_with_finite_grads_and_train_the_right_networks(rng)
 
 @pytest.mark.slow
 def test_phases_at_batch_4_256x320(rng):
-  stats, results = _run_phases(rng, 4, 256, 320)
+  stats, results = _run_phases(rng, 4, 256, 320, real_flow=True)
   _check_phases(stats, results)
 
 
@@ -170,8 +192,8 @@ def test_true_depth_and_pose_beat_a_wrong_pose():
   for label, pose in (('true', T), ('wrong', T @ np.diag([1, 1, 1, 1.0]) + np.array(
       [[0, 0, 0, 0.6], [0, 0, 0, -0.4], [0, 0, 0, 0], [0, 0, 0, 0]]))):
     model = EndoFASt3r(depth=TrueDepth(), pose=TinyPose(tuple(map(tuple, pose))),
-                       optical_flow=FlowNet('optical_flow'),
-                       appearance_flow=FlowNet('appearance_flow'))
+                       optical_flow=TinyFlow('optical_flow'),
+                       appearance_flow=TinyFlow('appearance_flow'))
     variables = init_variables(model, jax.random.PRNGKey(0), config)
     zero = lambda tree: jax.tree_util.tree_map(jnp.zeros_like, tree)
     params = dict(variables['params'])

@@ -8,6 +8,7 @@ import sys
 
 import cv2
 import jax
+import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
@@ -33,7 +34,14 @@ def demo_run(tmp_path_factory):
   synthetic.generate(data, sequences=1, frames=8, seed=0, height=config.data.height,
                      width=config.data.width, workers=1)
   model = endofast3r.build_model(config)
-  variables = endofast3r.init_variables(model, jax.random.PRNGKey(0), config)
+  # Only the depth and pose networks: evaluation and prediction never touch the flow nets,
+  # and initialising just these two keeps the test lean (the full init compiles for minutes).
+  x = jnp.zeros((1, config.data.height, config.data.width, 3))
+  view = model.pose_preprocess(x)
+  variables = {'params': {
+      'depth': model.depth.init(jax.random.PRNGKey(0), x)['params'],
+      'pose': model.pose.init(jax.random.PRNGKey(1), view, view)['params'],
+  }, 'batch_stats': {}}
   train_state = state.create(variables, {'main': optax.sgd(1e-3)}, jax.random.PRNGKey(0))
   ckpt = checkpoint.Checkpointer(str(root / 'work'), keep=1, best_metric='abs_rel',
                                  async_save=False)

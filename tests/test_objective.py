@@ -150,7 +150,7 @@ def _plane_scene(h, w):
   K = np.array([[0.82 * w, 0, 0.5 * w], [0, 1.02 * h, 0.5 * h], [0, 0, 1]])
   K_inv = np.linalg.inv(K)
   normal = np.array([0.1, -0.05, 1.0]) / np.linalg.norm([0.1, -0.05, 1.0])
-  angle, t = np.array([0.0, 0.01, 0.0]), np.array([0.4, 0.0, 0.1])
+  angle, t = np.array([0.0, 0.01, 0.0], np.float32), np.array([0.4, 0.0, 0.1])
   R = np.asarray(geometry.rodrigues(angle[None]))[0].astype(np.float64)
   grid = np.asarray(geometry.pixel_grid(h, w), np.float64)
   rays = np.concatenate([grid, np.ones((h, w, 1))], -1) @ K_inv.T

@@ -39,8 +39,8 @@ def demo_run(tmp_path_factory):
   x = jnp.zeros((1, config.data.height, config.data.width, 3))
   view = model.pose_preprocess(x)
   variables = {'params': {
-      'depth': model.depth.init(jax.random.PRNGKey(0), x)['params'],
-      'pose': model.pose.init(jax.random.PRNGKey(1), view, view)['params'],
+      'depth': jax.jit(model.depth.init)(jax.random.PRNGKey(0), x)['params'],
+      'pose': jax.jit(model.pose.init)(jax.random.PRNGKey(1), view, view)['params'],
   }, 'batch_stats': {}}
   train_state = state.create(variables, {'main': optax.sgd(1e-3)}, jax.random.PRNGKey(0))
   ckpt = checkpoint.Checkpointer(str(root / 'work'), keep=1, best_metric='abs_rel',

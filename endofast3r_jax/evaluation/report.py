@@ -77,8 +77,9 @@ def rows_from_results(results: dict[str, Any], method: str) -> list[dict[str, An
   """Table rows from ``eval.py``'s nested results.
 
   ``results['depth'][dataset]`` holds depth metrics, ``results['pose'][dataset][sequence]``
-  snippet-ATE results; ``total_m``, ``train_m`` and ``speed_ms`` go on every depth row. SCARED
-  sequences '1' and '2' fill ATE-T1 / ATE-T2; every sequence also gets a trajectory row.
+  snippet-ATE results; ``total_m``, ``train_m`` and ``speed_ms`` go on every depth row.
+  Trajectories '1' and '2' (SCARED's, or the synthetic set's) fill ATE-T1 / ATE-T2; every
+  trajectory also gets a row of its own (mean, std, RE, Sim(3) ATE-RMSE).
   """
   depth = results.get('depth', {})
   pose = results.get('pose', {})
@@ -91,7 +92,7 @@ def rows_from_results(results: dict[str, Any], method: str) -> list[dict[str, An
       row.update({k: res.get(k) for k in ('abs_rel', 'sq_rel', 'rmse')}, delta=res.get('a1'),
                  **common)
     for seq, column in (('1', 'ate_t1'), ('2', 'ate_t2')):
-      if dataset == 'SCARED' and seq in pose.get(dataset, {}):
+      if seq in pose.get(dataset, {}):
         row[column] = pose[dataset][seq]['ate_mean']
     rows.append(row)
   for dataset, sequences in pose.items():

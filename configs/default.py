@@ -100,6 +100,7 @@ def get_config() -> ml_collections.ConfigDict:
       'transform_encoder_checkpoint': '',
       'transform_checkpoint': '',
       'resnet_layers': 18,
+      'resnet_width': 64,  # ResNet-18's; smaller only for the demo and tests
       'decoder_channels': (16, 32, 64, 128, 256),
   })
 

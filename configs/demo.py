@@ -36,6 +36,9 @@ def get_config():
   pose.adapter_encoder.ranks = (8, 8, 4, 4)
   pose.adapter_decoder.ranks = (4, 4)
 
+  config.model.flow.resnet_width = 16
+  config.model.flow.decoder_channels = (8, 16, 16, 32, 64)
+
   config.optim.batch_size = 4
   config.optim.epochs = 4
   config.optim.steps_per_epoch = 100

@@ -60,13 +60,16 @@ def gaussian_kernel(sigma: float = 1.5) -> np.ndarray:
 
 
 def _gaussian_filter(x: jnp.ndarray, kernel_1d: np.ndarray) -> jnp.ndarray:
-  """Depthwise 2-D Gaussian of x [N, H, W, C], 'valid' (the caller pads)."""
-  channels = x.shape[-1]
-  kernel_2d = np.outer(kernel_1d, kernel_1d).astype(np.float32)
-  kernel = jnp.asarray(np.tile(kernel_2d[:, :, None, None], (1, 1, 1, channels)), x.dtype)
-  return jax.lax.conv_general_dilated(x, kernel, (1, 1), 'VALID',
-                                      dimension_numbers=('NHWC', 'HWIO', 'NHWC'),
-                                      feature_group_count=channels, precision=_HI)
+  """2-D Gaussian of x [N, H, W, C] per channel, 'valid' (the caller pads).
+
+  torchmetrics' 2-D kernel is the outer product of the 1-D one, so the filter is applied as
+  two 1-D passes of shifted weighted sums. Equal up to float rounding to the depthwise conv, it
+  is far cheaper (forward and backward) than a grouped convolution on XLA's CPU backend.
+  """
+  taps = kernel_1d.shape[0]
+  height, width = x.shape[1] - taps + 1, x.shape[2] - taps + 1
+  rows = sum(float(w) * x[:, i:i + height] for i, w in enumerate(kernel_1d))
+  return sum(float(w) * rows[:, :, j:j + width] for j, w in enumerate(kernel_1d))
 
 
 def _ssim_and_cs(x: jnp.ndarray, y: jnp.ndarray, kernel_1d: np.ndarray, data_range: float,

@@ -105,6 +105,7 @@ class FlowNet(nn.Module):
   kind: str
   num_layers: int = 18
   decoder_channels: Sequence[int] = DECODER_CHANNELS
+  encoder_width: int = ENCODER_CHANNELS[0]
   dtype: Any = None
 
   @nn.compact
@@ -118,8 +119,8 @@ class FlowNet(nn.Module):
       raise ValueError(f'FlowNet({self.kind}): height and width must be multiples of 32, '
                        f'got {height}x{width}')
     x = jnp.concatenate([source, target], axis=-1)
-    features = ResNetEncoder(self.num_layers, num_input_images=2, dtype=self.dtype,
-                             name='encoder')(x, train)
+    features = ResNetEncoder(self.num_layers, num_input_images=2, base_width=self.encoder_width,
+                             dtype=self.dtype, name='encoder')(x, train)
     return FlowDecoder(self.kind, tuple(self.decoder_channels), dtype=self.dtype,
                        name='decoder')(features)
 
@@ -127,7 +128,8 @@ class FlowNet(nn.Module):
 def flow_net_from_config(flow_cfg, kind: str, dtype=jnp.float32) -> FlowNet:
   """``config.model.flow`` -> the optical-flow or appearance-flow network."""
   return FlowNet(kind, num_layers=int(flow_cfg.resnet_layers),
-                 decoder_channels=tuple(flow_cfg.decoder_channels), dtype=dtype)
+                 decoder_channels=tuple(flow_cfg.decoder_channels),
+                 encoder_width=int(flow_cfg.resnet_width), dtype=dtype)
 
 
 __all__ = ['ENCODER_CHANNELS', 'DECODER_CHANNELS', 'FlowDecoder', 'FlowNet',

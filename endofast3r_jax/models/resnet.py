@@ -86,6 +86,7 @@ class ResNetEncoder(nn.Module):
   """
   num_layers: int = 18
   num_input_images: int = 1
+  base_width: int = ENCODER_CHANNELS[0]  # 64 is ResNet-18; smaller widths are for demos/tests
   dtype: Any = None
 
   @nn.compact
@@ -96,12 +97,13 @@ class ResNetEncoder(nn.Module):
     if x.ndim != 4 or x.shape[-1] != 3 * self.num_input_images:
       raise ValueError(f'ResNetEncoder: expected [B, H, W, {3 * self.num_input_images}] input, '
                        f'got {x.shape}')
-    y = _conv(64, 7, 2, 'conv1', self.dtype)(x)
+    channels = [c * self.base_width // ENCODER_CHANNELS[0] for c in ENCODER_CHANNELS]
+    y = _conv(channels[0], 7, 2, 'conv1', self.dtype)(x)
     y = nn.relu(BatchNorm(dtype=self.dtype, name='bn1')(y, train))
     features = [y]
     y = nn.max_pool(y, (3, 3), (2, 2), padding=((1, 1), (1, 1)))
     for stage, blocks in enumerate(RESNET_STAGES[self.num_layers]):
-      width = ENCODER_CHANNELS[stage + 1]
+      width = channels[stage + 1]
       for j in range(blocks):
         stride = 2 if (stage > 0 and j == 0) else 1
         y = BasicBlock(width, stride, dtype=self.dtype, name=f'layer{stage + 1}_{j}')(y, train)

@@ -185,5 +185,7 @@ def get_config() -> ml_collections.ConfigDict:
       'min_depth': 1e-3,
       'max_depth': 150.0,
       'export_images': True,
+      # Validate once before the first step too: the baseline of the starting weights.
+      'validate_at_start': True,
   })
   return c

@@ -39,14 +39,20 @@ def get_config():
   config.model.flow.resnet_width = 16
   config.model.flow.decoder_channels = (8, 16, 16, 32, 64)
 
+  # With no pretrained weights a frozen backbone is only a random projection, so the demo
+  # trains every depth and pose parameter (adapters included); with the official checkpoints
+  # keep the paper's partition from default.py.
+  config.trainable.depth = (r'depth/.*',)
+  config.trainable.pose = (r'pose/.*',)
+
   config.optim.batch_size = 4
   config.optim.epochs = 4
-  config.optim.steps_per_epoch = 100
+  config.optim.steps_per_epoch = 40
   config.optim.lr_step_epochs = 3
-  config.optim.learning_rate = 2e-4
+  config.optim.learning_rate = 3e-4
 
-  config.checkpoint.every_steps = 100
+  config.checkpoint.every_steps = 40
   config.logging.every_steps = 10
-  config.logging.images_every_steps = 100
+  config.logging.images_every_steps = 40
   config.eval.batch_size = 8
   return config

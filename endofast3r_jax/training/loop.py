@@ -271,11 +271,27 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
         and 'disp0' in outputs):
       writer.depth_images(step, np.asarray(jax.device_get(outputs['disp0'])), frames)
 
+  def record_validation(step: int, val_metrics: dict[str, float]) -> None:
+    nonlocal best
+    evals.append((step, val_metrics))
+    writer.scalars(step, val_metrics, 'val')
+    value = val_metrics[config.checkpoint.best_metric]
+    if _is_better(config.checkpoint.best_metric, value, best['value']):
+      best = {'step': step, 'value': float(value)}
+    log.info('epoch %d (step %d): val %s', step // steps_per_epoch, step,
+             ', '.join(f'{k}={v:.4f}' for k, v in val_metrics.items()
+                       if k in depth_metrics.METRIC_NAMES))
+
   # ---------------------------------------------------------------- loop
   pending = None
   step = start_step
   with tqdm_logging.logging_redirect_tqdm():
     try:
+      if start_step == 0 and config.eval.validate_at_start:
+        # The starting point (the pretrained models, or random init) as a baseline.
+        val_metrics = validate(state.variables)
+        if val_metrics:
+          record_validation(0, val_metrics)
       while step < total_steps:
         local = next(batches)
         state, metrics, outputs = train_step(state, mesh.shard_batch(local))
@@ -293,14 +309,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
         if epoch_end:
           val_metrics = validate(state.variables)
           if val_metrics:
-            evals.append((step, val_metrics))
-            writer.scalars(step, val_metrics, 'val')
-            value = val_metrics[config.checkpoint.best_metric]
-            if _is_better(config.checkpoint.best_metric, value, best['value']):
-              best = {'step': step, 'value': float(value)}
-            log.info('epoch %d (step %d): val %s', step // steps_per_epoch, step,
-                     ', '.join(f'{k}={v:.4f}' for k, v in val_metrics.items()
-                               if k in depth_metrics.METRIC_NAMES))
+            record_validation(step, val_metrics)
         if epoch_end or step % config.checkpoint.every_steps == 0:
           checkpointer.save(state, data_position=position(step), config_json=config_json,
                             metrics=({k: v for k, v in val_metrics.items()

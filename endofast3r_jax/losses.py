@@ -105,10 +105,10 @@ def _avg_pool2(x: jnp.ndarray) -> jnp.ndarray:
   return x.reshape(batch, height // 2, 2, width // 2, 2, channels).mean(axis=(2, 4))
 
 
-def ms_ssim(x: jnp.ndarray, y: jnp.ndarray, data_range: float = 1.0, *,
+def ms_ssim_per_image(x: jnp.ndarray, y: jnp.ndarray, data_range: float = 1.0, *,
             betas: Sequence[float] = MS_SSIM_BETAS, sigma: float = 1.5, k1: float = 0.01,
             k2: float = 0.03) -> jnp.ndarray:
-  """Batch-mean MS-SSIM of NHWC images, torchmetrics'
+  """Per-image MS-SSIM [B] of NHWC images, before torchmetrics' batch mean in
   ``MultiScaleStructuralSimilarityIndexMeasure(data_range=1.0)`` (normalize='relu').
 
   Per image: Π_{i<4} relu(cs_i)^β_i · relu(ssim_4)^β_4 over 5 levels separated by 2x2 average
@@ -135,10 +135,18 @@ def ms_ssim(x: jnp.ndarray, y: jnp.ndarray, data_range: float = 1.0, *,
   # relu(v)^β with a zero (not NaN: inf · 0) gradient where relu clamps to 0; equal values.
   safe = jnp.where(positive, stacked, 1.0)
   weighted = jnp.where(positive, safe ** jnp.asarray(betas, x.dtype)[:, None], 0.0)
-  return jnp.prod(weighted, axis=0).mean()
+  return jnp.prod(weighted, axis=0)
 
 
 # ------------------------------------------------------------------------------------ photometric
+
+
+
+def ms_ssim(x: jnp.ndarray, y: jnp.ndarray, data_range: float = 1.0, **kwargs) -> jnp.ndarray:
+  """Batch-mean MS-SSIM, torchmetrics' ``MultiScaleStructuralSimilarityIndexMeasure(data_range)``
+  with its defaults (see :func:`ms_ssim_per_image`): a scalar."""
+  return ms_ssim_per_image(x, y, data_range, **kwargs).mean()
+
 
 def l1_map(pred: jnp.ndarray, target: jnp.ndarray) -> jnp.ndarray:
   """Channel-mean absolute difference [B, H, W, 1]."""
@@ -161,8 +169,24 @@ def reprojection_loss(pred: jnp.ndarray, target: jnp.ndarray, mask: jnp.ndarray,
 
   MS-SSIM is one scalar per batch, so the mask only weights the L1 part.
   """
-  structural = 1.0 - ms_ssim(pred, target, data_range=1.0)
-  return masked_mean(ssim_weight * structural + (1.0 - ssim_weight) * l1_map(pred, target), mask)
+  return reprojection_losses([pred], [target], [mask], ssim_weight)[0]
+
+
+def reprojection_losses(preds: Sequence[jnp.ndarray], targets: Sequence[jnp.ndarray],
+                        masks: Sequence[jnp.ndarray], ssim_weight: float = 0.9) -> jnp.ndarray:
+  """:func:`reprojection_loss` of each (pred, target, mask) group, [G].
+
+  The groups (all of one shape) share a single MS-SSIM call on their concatenated batches;
+  each group's value is the mean over its own images, so the result equals separate calls,
+  with one filter pyramid in the compiled graph instead of one per group.
+  """
+  chex.assert_equal_shape(list(preds) + list(targets))
+  batch = preds[0].shape[0]
+  per_image = ms_ssim_per_image(jnp.concatenate(preds), jnp.concatenate(targets), data_range=1.0)
+  structural = 1.0 - per_image.reshape(len(preds), batch).mean(axis=1)
+  return jnp.stack([
+      masked_mean(ssim_weight * structural[g] + (1.0 - ssim_weight) * l1_map(p, t), m)
+      for g, (p, t, m) in enumerate(zip(preds, targets, masks))])
 
 
 # ------------------------------------------------------------------------------------ smoothness

@@ -146,10 +146,13 @@ def flow_phase_loss(params: Params, batch_stats: Params, batch: dict, rng: jax.A
   n = len(per_source)
   metrics, total = {}, 0.0
   rep_sum, smooth_sum = 0.0, 0.0
+  reprojection = losses.reprojection_losses(
+      [src['registration'][s] for s in range(num_scales) for src in per_source],
+      [jax.lax.stop_gradient(src['refined'][s]) for s in range(num_scales) for src in per_source],
+      [src['mask'] for _ in range(num_scales) for src in per_source],
+      loss_cfg.ssim_weight).reshape(num_scales, n)
   for s in range(num_scales):
-    rep = sum(losses.reprojection_loss(src['registration'][s],
-                                       jax.lax.stop_gradient(src['refined'][s]), src['mask'],
-                                       loss_cfg.ssim_weight) for src in per_source) / n
+    rep = reprojection[s].sum() / n
     smooth = sum(losses.flow_smoothness(src['flow'][s], colors[s]) for src in per_source) / n
     loss_s = rep + loss_cfg.flow_smoothness_weight * smooth / 2**s
     metrics[f'loss/scale_{s}'] = loss_s
@@ -204,21 +207,24 @@ def main_phase_loss(params: Params, batch_stats: Params, batch: dict, rng: jax.A
   terms = {'reprojection': 0.0, 'transform_constraint': 0.0, 'transform_smoothness': 0.0,
            'disparity_smoothness': 0.0}
   metrics, total = {}, 0.0
-  warped0 = depth0 = None
+  depths = [geometry.disp_to_depth(_upsample(disps[s], size), model.min_depth,
+                                   model.max_depth)[1] for s in range(num_scales)]
+  warped = [[geometry.warp_by_depth(frames[:, f], depths[s], K, K_inv, T)
+             for f, T in enumerate(poses, start=1)] for s in range(num_scales)]
+  reprojection = losses.reprojection_losses(
+      [warped[s][i] for s in range(num_scales) for i in range(n)],
+      [src['refined'][s] for s in range(num_scales) for src in per_source],
+      [src['mask'] for _ in range(num_scales) for src in per_source],
+      loss_cfg.ssim_weight).reshape(num_scales, n)
   for s in range(num_scales):
-    _, depth = geometry.disp_to_depth(_upsample(disps[s], size), model.min_depth,
-                                      model.max_depth)
-    rep = ax = rs = 0.0
-    for f, (src, T) in enumerate(zip(per_source, poses), start=1):
-      warped = geometry.warp_by_depth(frames[:, f], depth, K, K_inv, T)
+    rep = reprojection[s].sum()
+    ax = rs = 0.0
+    for src in per_source:
       mask = src['mask']
-      rep += losses.reprojection_loss(warped, src['refined'][s], mask, loss_cfg.ssim_weight)
       ax += losses.transform_constraint(src['refined'][s],
                                         jax.lax.stop_gradient(src['registration'][0]), mask)
       rs += losses.transform_smoothness(src['transform_high'][s], frames[:, 0],
                                         jax.lax.stop_gradient(src['registration'][s]), mask)
-      if s == 0 and f == 1:
-        warped0, depth0 = warped, depth
     smooth = losses.disparity_smoothness(disps[s], colors[s])
     loss_s = (rep / n + loss_cfg.transform_constraint_weight * ax / n
               + loss_cfg.transform_smoothness_weight * rs / n
@@ -235,7 +241,7 @@ def main_phase_loss(params: Params, batch_stats: Params, batch: dict, rng: jax.A
       'translation_norm': jnp.mean(jnp.stack([jnp.linalg.norm(T[:, :3, 3], axis=-1)
                                               for T in poses])),
   })
-  outputs = {'disp0': disps[0], 'depth0': depth0, 'warped0': warped0,
+  outputs = {'disp0': disps[0], 'depth0': depths[0], 'warped0': warped[0][0],
              'refined0': per_source[0]['refined'][0], 'mask': per_source[0]['mask'],
              'poses': jnp.stack(poses, axis=1)}
   return total, {'metrics': metrics, 'batch_stats': new_stats, 'outputs': outputs}

@@ -23,8 +23,10 @@ $(VENV)/.installed-dev: $(VENV)/.installed requirements-dev.txt requirements-nod
 install: $(VENV)/.installed
 install-dev: $(VENV)/.installed-dev
 
-demo: install
+$(DATA_DIR)/synthetic.json: | $(VENV)/.installed
 	$(PY) -m endofast3r_jax.data.synthetic --out $(DATA_DIR)
+
+demo: install $(DATA_DIR)/synthetic.json
 	$(PY) train.py --config configs/demo.py --workdir $(DEMO_DIR) --config.data.root=$(DATA_DIR)
 	$(PY) eval.py --config configs/demo.py --checkpoint $(DEMO_DIR) --config.data.root=$(DATA_DIR)
 

@@ -90,6 +90,9 @@ def get_config() -> ml_collections.ConfigDict:
       'dec_width': 768, 'dec_depth': 12, 'dec_heads': 12,
       'mlp_ratio': 4,
       'head_width': 1024,
+      # Reloc3rX multiplies axis-angle and translation by 0.001 (the reference's
+      # convert_pose_to_4x4), which suits a pretrained trunk and SCARED's motion.
+      'head_output_scale': 0.001,
       'adapter_encoder': adapter_config('domora', POSE_ENCODER_RANKS),
       'adapter_decoder': adapter_config('domora', POSE_DECODER_RANKS),
   })

@@ -97,6 +97,7 @@ class PoseHead(nn.Module):
   kind: str = 'reloc3r'
   width: int = 1024  # 4·patch²
   num_res_blocks: int = 2
+  output_scale: float = RELOC3RX_OUTPUT_SCALE  # reloc3rx only
 
   @nn.compact
   def __call__(self, tokens: jnp.ndarray, grid: tuple[int, int]) -> jnp.ndarray:
@@ -125,8 +126,8 @@ class PoseHead(nn.Module):
       rotation = svd_orthogonalize(dense(9, self.width, 'fc_rot')(x).reshape(batch, 3, 3))
       return _pose_matrix(rotation, translation)
     axis_angle = dense(3, self.width, 'fc_rot')(x)
-    return geometry.pose_from_axis_angle(RELOC3RX_OUTPUT_SCALE * axis_angle,
-                                         RELOC3RX_OUTPUT_SCALE * translation)
+    return geometry.pose_from_axis_angle(self.output_scale * axis_angle,
+                                         self.output_scale * translation)
 
 
 # ------------------------------------------------------------------ the network
@@ -166,6 +167,7 @@ class Reloc3r(nn.Module):
   patch_size: int = 16
   head: str = 'reloc3rx'
   head_width: int = 1024
+  head_output_scale: float = RELOC3RX_OUTPUT_SCALE
   enc_adapters: tuple[AdapterSpec | None, ...] = ()
   dec_adapters: tuple[AdapterSpec | None, ...] = ()
   rope_base: float = croco.ROPE_BASE
@@ -224,7 +226,8 @@ class Reloc3r(nn.Module):
     feats, positions = self.encode(jnp.concatenate([view1, view2], axis=0), train)
     dec1, dec2 = self.decode(feats[:batch], feats[batch:], positions, train)
     grid = (height // self.patch_size, width // self.patch_size)
-    pose = PoseHead(self.head, self.head_width, name='head')(dec2, grid)
+    pose = PoseHead(self.head, self.head_width, output_scale=self.head_output_scale,
+                    name='head')(dec2, grid)
     return {'pose': pose, 'tokens': (dec1, dec2)}
 
 
@@ -238,6 +241,7 @@ def pose_model_from_config(pose_cfg: Any, dtype: jnp.dtype = jnp.float32,
       enc_width=enc_width, enc_depth=pose_cfg.enc_depth, enc_heads=pose_cfg.enc_heads,
       dec_width=dec_width, dec_depth=pose_cfg.dec_depth, dec_heads=pose_cfg.dec_heads,
       mlp_ratio=pose_cfg.mlp_ratio, head=pose_cfg.head, head_width=pose_cfg.head_width,
+      head_output_scale=float(pose_cfg.head_output_scale),
       enc_adapters=adapters.block_specs(pose_cfg.adapter_encoder, enc_width, 3 * enc_width,
                                         num_blocks=pose_cfg.enc_depth),
       dec_adapters=adapters.block_specs(pose_cfg.adapter_decoder, dec_width, 3 * dec_width,

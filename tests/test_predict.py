@@ -64,7 +64,8 @@ def test_eval_on_demo_checkpoint_prints_table(demo_run, tmp_path):
   assert depth['num_frames'] == 6 and 0.0 <= depth['a1'] <= 1.0 and depth['abs_rel'] > 0.0
   pose = results['pose']['synthetic']['1']
   assert pose['num_snippets'] == 6 and np.isfinite(pose['ate_mean'])
-  assert results['total_m'] > results['train_m'] > 0.0
+  # configs/demo.py trains every depth parameter (random init: nothing to keep frozen).
+  assert results['total_m'] == results['train_m'] > 0.0
   assert (tmp_path / 'eval_results.md').read_text().startswith('| Dataset | Method |')
   exported = tmp_path / 'eval_exports'
   assert cv2.imread(str(exported / 'trajectories' / 'synthetic_sq1.png')) is not None

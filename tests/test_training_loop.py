@@ -88,7 +88,7 @@ def test_run_writes_what_a_user_sees(reference_run):
   assert [float(r['lr']) for r in rows] == pytest.approx([3e-3] * 3 + [3e-4] * 3)
   with open(os.path.join(reference_run, 'metrics.csv'), newline='') as f:
     val = [r for r in csv.DictReader(f) if r['split'] == 'val']
-  assert [int(r['step']) for r in val] == [6, 12]
+  assert [int(r['step']) for r in val] == [0, 6, 12]  # the step-0 baseline, then each epoch
   assert all(0.0 < float(r['abs_rel']) < 1.0 for r in val)
   assert sorted(os.listdir(os.path.join(reference_run, 'images'))) == [
       'step_0000006.png', 'step_0000012.png']

@@ -271,12 +271,12 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
         and 'disp0' in outputs):
       writer.depth_images(step, np.asarray(jax.device_get(outputs['disp0'])), frames)
 
-  def record_validation(step: int, val_metrics: dict[str, float]) -> None:
+  def record_validation(step: int, val_metrics: dict[str, float], track_best: bool = True) -> None:
     nonlocal best
     evals.append((step, val_metrics))
     writer.scalars(step, val_metrics, 'val')
     value = val_metrics[config.checkpoint.best_metric]
-    if _is_better(config.checkpoint.best_metric, value, best['value']):
+    if track_best and _is_better(config.checkpoint.best_metric, value, best['value']):
       best = {'step': step, 'value': float(value)}
     log.info('epoch %d (step %d): val %s', step // steps_per_epoch, step,
              ', '.join(f'{k}={v:.4f}' for k, v in val_metrics.items()
@@ -288,10 +288,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
   with tqdm_logging.logging_redirect_tqdm():
     try:
       if start_step == 0 and config.eval.validate_at_start:
-        # The starting point (the pretrained models, or random init) as a baseline.
+        # The starting point (the pretrained models, or random init) as a baseline; no
+        # checkpoint holds step 0, so it cannot be the best one.
         val_metrics = validate(state.variables)
         if val_metrics:
-          record_validation(0, val_metrics)
+          record_validation(0, val_metrics, track_best=False)
       while step < total_steps:
         local = next(batches)
         state, metrics, outputs = train_step(state, mesh.shard_batch(local))

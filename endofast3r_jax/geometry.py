@@ -51,9 +51,10 @@ def invert_pose(pose: jnp.ndarray) -> jnp.ndarray:
 
 # ------------------------------------------------------------------------------------ depth
 
-def disp_to_depth(disp: jnp.ndarray, min_depth: float,
-                  max_depth: float) -> tuple[jnp.ndarray, jnp.ndarray]:
-  """Sigmoid disparity -> (scaled disparity, depth), Monodepth2's ``layers.disp_to_depth``."""
+def disp_to_depth(disp: jnp.ndarray, min_depth: float = 0.1,
+                  max_depth: float = 150.0) -> tuple[jnp.ndarray, jnp.ndarray]:
+  """Sigmoid disparity -> (scaled disparity, depth in [min, max]), Monodepth2's
+  ``layers.disp_to_depth``. Works on numpy and jax arrays alike."""
   min_disp = 1.0 / max_depth
   max_disp = 1.0 / min_depth
   scaled_disp = min_disp + (max_disp - min_disp) * disp

@@ -23,6 +23,8 @@ import warnings
 import cv2
 import numpy as np
 
+from endofast3r_jax import geometry
+
 METRIC_NAMES = ('abs_rel', 'sq_rel', 'rmse', 'rmse_log', 'a1', 'a2', 'a3')
 MIN_DEPTH = 1e-3
 MAX_DEPTH = 150.0
@@ -31,9 +33,8 @@ MAX_DEPTH = 150.0
 def disp_to_scaled_disp(disp: np.ndarray, min_depth: float = 0.1,
                         max_depth: float = 150.0) -> np.ndarray:
   """Sigmoid disparity in (0, 1) -> ``disp_to_depth``'s scaled disparity (1 / depth)."""
-  min_disp = 1.0 / max_depth
-  max_disp = 1.0 / min_depth
-  return (min_disp + (max_disp - min_disp) * disp).astype(np.asarray(disp).dtype)
+  disp = np.asarray(disp)
+  return np.asarray(geometry.disp_to_depth(disp, min_depth, max_depth)[0], disp.dtype)
 
 
 def compute_depth_errors(gt: np.ndarray, pred: np.ndarray) -> np.ndarray:

@@ -25,6 +25,7 @@ import ml_collections
 import numpy as np
 
 from endofast3r_jax import adapters, resize
+from endofast3r_jax.geometry import disp_to_depth  # re-exported: the depth head's output rule
 from endofast3r_jax.adapters import AdapterSpec
 from endofast3r_jax.models.dinov2 import VARIANTS, DinoV2, ViTConfig
 from endofast3r_jax.models.dpt import DPTNeck, DepthHead
@@ -118,14 +119,6 @@ def depth_model_from_config(depth_cfg: ml_collections.ConfigDict, dtype: jnp.dty
       width=depth_cfg.width, depth=depth_cfg.depth, num_heads=depth_cfg.num_heads,
       features=depth_cfg.features, out_channels=depth_cfg.out_channels,
       out_indices=depth_cfg.out_indices)
-
-
-def disp_to_depth(disp: jnp.ndarray, min_depth: float = 0.1,
-                  max_depth: float = 150.0) -> tuple[jnp.ndarray, jnp.ndarray]:
-  """Monodepth2 ``disp_to_depth``: sigmoid disparity -> (scaled_disp, depth in [min, max])."""
-  min_disp, max_disp = 1.0 / max_depth, 1.0 / min_depth
-  scaled_disp = min_disp + (max_disp - min_disp) * disp
-  return scaled_disp, 1.0 / scaled_disp
 
 
 def zero_shot_input_size(height: int, width: int, input_size: int = 518,

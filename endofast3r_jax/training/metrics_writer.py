@@ -12,21 +12,12 @@ from collections.abc import Mapping
 import csv
 import os
 
-import matplotlib
 import matplotlib.image
 import numpy as np
 
+from endofast3r_jax.evaluation.exports import colorize_disparity
+
 _FIXED = ('step', 'split')
-
-
-def colorize_disparity(disp: np.ndarray, cmap: str = 'magma') -> np.ndarray:
-  """[H, W] disparity → [H, W, 3] uint8, normalised by its 95th percentile (Monodepth2 style)."""
-  disp = np.asarray(disp, np.float32)
-  if disp.ndim == 3:
-    disp = disp[..., 0]
-  vmin, vmax = float(disp.min()), float(np.percentile(disp, 95))
-  scaled = np.clip((disp - vmin) / max(vmax - vmin, 1e-8), 0.0, 1.0)
-  return (matplotlib.colormaps[cmap](scaled)[..., :3] * 255).astype(np.uint8)
 
 
 class CsvWriter:

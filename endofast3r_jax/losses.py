@@ -8,6 +8,7 @@ places where the paper's wording and the code differ.
 from __future__ import annotations
 
 from collections.abc import Sequence
+import functools
 
 import chex
 import jax
@@ -59,22 +60,46 @@ def gaussian_kernel(sigma: float = 1.5) -> np.ndarray:
   return gauss / gauss.sum()
 
 
-def _gaussian_filter(x: jnp.ndarray, kernel_1d: np.ndarray) -> jnp.ndarray:
-  """2-D Gaussian of x [N, H, W, C] per channel, 'valid' (the caller pads).
+@functools.lru_cache(maxsize=64)
+def reflect_filter_matrix(size: int, kernel_1d: tuple[float, ...]) -> np.ndarray:
+  """[size, size] matrix F with F @ v = the 'valid' 1-D filter of reflect-padded v.
 
-  torchmetrics' 2-D kernel is the outer product of the 1-D one, so the filter is applied as
-  two 1-D passes of shifted weighted sums. Equal up to float rounding to the depthwise conv, it
-  is far cheaper (forward and backward) than a grouped convolution on XLA's CPU backend.
+  Row o holds the kernel taps at the padded positions o .. o + taps - 1, each folded back onto
+  the source index that ``mode='reflect'`` padding copies (the edge itself is not repeated).
   """
-  taps = kernel_1d.shape[0]
-  height, width = x.shape[1] - taps + 1, x.shape[2] - taps + 1
-  rows = sum(float(w) * x[:, i:i + height] for i, w in enumerate(kernel_1d))
-  return sum(float(w) * rows[:, :, j:j + width] for j, w in enumerate(kernel_1d))
+  taps = len(kernel_1d)
+  pad = (taps - 1) // 2
+  if size <= pad:
+    raise ValueError(f'a {taps}-tap reflect-padded filter needs more than {pad} samples, '
+                     f'got {size}')
+  source = np.abs(np.arange(-pad, size + pad))
+  source = np.where(source > size - 1, 2 * (size - 1) - source, source)
+  matrix = np.zeros((size, size), np.float32)
+  for tap, weight in enumerate(kernel_1d):
+    np.add.at(matrix, (np.arange(size), source[tap:tap + size]), np.float32(weight))
+  return matrix
+
+
+def _gaussian_filter(x: jnp.ndarray, kernel_1d: np.ndarray) -> jnp.ndarray:
+  """Reflect-padded 2-D Gaussian of x [N, C, H, W] per channel, output [N, C, H, W].
+
+  torchmetrics pads by reflection and convolves with the outer product of the 1-D kernel; both
+  steps are linear and separable, so the filter is F_H · x · F_Wᵀ with the banded matrices of
+  :func:`reflect_filter_matrix`. Two plain matmuls are several times cheaper, forward and
+  backward, than shifted sums or a grouped convolution on XLA's CPU backend; ``HIGHEST``
+  precision keeps float32 accumulation where a GPU would default to TF32.
+  """
+  taps = tuple(float(w) for w in kernel_1d)
+  rows = jnp.asarray(reflect_filter_matrix(x.shape[2], taps))
+  cols = jnp.asarray(reflect_filter_matrix(x.shape[3], taps))
+  x = jnp.einsum('nchw,pw->nchp', x, cols, precision=_HI)
+  return jnp.einsum('oh,nchp->ncop', rows, x, precision=_HI)
 
 
 def _ssim_and_cs(x: jnp.ndarray, y: jnp.ndarray, kernel_1d: np.ndarray, data_range: float,
                  k1: float, k2: float) -> tuple[jnp.ndarray, jnp.ndarray]:
-  """Per-image mean SSIM and contrast-sensitivity [B], torchmetrics ``_ssim_update`` style.
+  """Per-image mean SSIM and contrast-sensitivity [B] of x, y [B, C, H, W], torchmetrics
+  ``_ssim_update`` style.
 
   torchmetrics (>= 1.5) averages the SSIM map over the whole output (the reflect-padded input
   filtered 'valid', i.e. H x W) but crops the CS map by the pad before averaging.
@@ -82,9 +107,6 @@ def _ssim_and_cs(x: jnp.ndarray, y: jnp.ndarray, kernel_1d: np.ndarray, data_ran
   pad = (kernel_1d.shape[0] - 1) // 2
   c1 = (k1 * data_range)**2
   c2 = (k2 * data_range)**2
-  widths = ((0, 0), (pad, pad), (pad, pad), (0, 0))
-  x = jnp.pad(x, widths, mode='reflect')
-  y = jnp.pad(y, widths, mode='reflect')
   stacked = jnp.concatenate([x, y, x * x, y * y, x * y], axis=0)
   mu_x, mu_y, xx, yy, xy = jnp.split(_gaussian_filter(stacked, kernel_1d), 5, axis=0)
   mu_x_sq, mu_y_sq, mu_xy = mu_x**2, mu_y**2, mu_x * mu_y
@@ -94,15 +116,15 @@ def _ssim_and_cs(x: jnp.ndarray, y: jnp.ndarray, kernel_1d: np.ndarray, data_ran
   upper = 2 * sigma_xy + c2
   lower = sigma_x_sq + sigma_y_sq + c2
   ssim_map = ((2 * mu_xy + c1) * upper) / ((mu_x_sq + mu_y_sq + c1) * lower)
-  cs_map = (upper / lower)[:, pad:-pad, pad:-pad, :]
+  cs_map = (upper / lower)[:, :, pad:-pad, pad:-pad]
   return ssim_map.mean(axis=(1, 2, 3)), cs_map.mean(axis=(1, 2, 3))
 
 
 def _avg_pool2(x: jnp.ndarray) -> jnp.ndarray:
-  """F.avg_pool2d(x, 2): 2x2 mean, stride 2, odd remainders dropped."""
-  batch, height, width, channels = x.shape
-  x = x[:, :height // 2 * 2, :width // 2 * 2]
-  return x.reshape(batch, height // 2, 2, width // 2, 2, channels).mean(axis=(2, 4))
+  """F.avg_pool2d(x, 2) of x [N, C, H, W]: 2x2 mean, stride 2, odd remainders dropped."""
+  batch, channels, height, width = x.shape
+  x = x[:, :, :height // 2 * 2, :width // 2 * 2]
+  return x.reshape(batch, channels, height // 2, 2, width // 2, 2).mean(axis=(3, 5))
 
 
 def ms_ssim_per_image(x: jnp.ndarray, y: jnp.ndarray, data_range: float = 1.0, *,
@@ -124,6 +146,8 @@ def ms_ssim_per_image(x: jnp.ndarray, y: jnp.ndarray, data_range: float = 1.0, *
   if coarsest <= pad:
     raise ValueError(f'ms_ssim: image {x.shape[1]}x{x.shape[2]} is too small for {len(betas)} '
                      f'levels; the coarsest level ({coarsest} px) must exceed the pad {pad}')
+  # Channels-first inside: the filter's matmuls then contract the two minor axes.
+  x, y = jnp.moveaxis(x, -1, 1), jnp.moveaxis(y, -1, 1)
   values = []
   for level in range(len(betas)):
     sim, cs = _ssim_and_cs(x, y, kernel_1d, data_range, k1, k2)
@@ -169,24 +193,29 @@ def reprojection_loss(pred: jnp.ndarray, target: jnp.ndarray, mask: jnp.ndarray,
 
   MS-SSIM is one scalar per batch, so the mask only weights the L1 part.
   """
-  return reprojection_losses([pred], [target], [mask], ssim_weight)[0]
+  return reprojection_losses(pred[None], target[None], mask[None], ssim_weight)[0]
 
 
-def reprojection_losses(preds: Sequence[jnp.ndarray], targets: Sequence[jnp.ndarray],
-                        masks: Sequence[jnp.ndarray], ssim_weight: float = 0.9) -> jnp.ndarray:
-  """:func:`reprojection_loss` of each (pred, target, mask) group, [G].
+def reprojection_losses(preds: jnp.ndarray, targets: jnp.ndarray, masks: jnp.ndarray,
+                        ssim_weight: float = 0.9) -> jnp.ndarray:
+  """:func:`reprojection_loss` of each group g of the stacks preds, targets [G, B, H, W, C] and
+  masks [G, B, H, W, 1], [G].
 
-  The groups (all of one shape) share a single MS-SSIM call on their concatenated batches;
-  each group's value is the mean over its own images, so the result equals separate calls,
-  with one filter pyramid in the compiled graph instead of one per group.
+  All groups share one MS-SSIM call on the merged batch; each group's value is the mean over
+  its own images, so the result equals separate calls, with one filter pyramid in the
+  compiled graph instead of one per group.
   """
-  chex.assert_equal_shape(list(preds) + list(targets))
-  batch = preds[0].shape[0]
-  per_image = ms_ssim_per_image(jnp.concatenate(preds), jnp.concatenate(targets), data_range=1.0)
-  structural = 1.0 - per_image.reshape(len(preds), batch).mean(axis=1)
-  return jnp.stack([
-      masked_mean(ssim_weight * structural[g] + (1.0 - ssim_weight) * l1_map(p, t), m)
-      for g, (p, t, m) in enumerate(zip(preds, targets, masks))])
+  chex.assert_rank([preds, targets, masks], 5)
+  chex.assert_equal_shape([preds, targets])
+  chex.assert_equal_shape_prefix([preds, masks], 4)
+  groups, batch = preds.shape[:2]
+  per_image = ms_ssim_per_image(preds.reshape((-1,) + preds.shape[2:]),
+                                targets.reshape((-1,) + targets.shape[2:]), data_range=1.0)
+  structural = 1.0 - per_image.reshape(groups, batch).mean(axis=1)
+  per_pixel = (ssim_weight * structural[:, None, None, None, None]
+               + (1.0 - ssim_weight) * jnp.abs(targets - preds).mean(axis=-1, keepdims=True))
+  axes = (1, 2, 3, 4)
+  return (per_pixel * masks).sum(axes) / jnp.maximum(masks.sum(axes), 1.0)
 
 
 # ------------------------------------------------------------------------------------ smoothness

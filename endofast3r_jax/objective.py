@@ -29,6 +29,7 @@ import ml_collections
 
 from endofast3r_jax import geometry, losses
 from endofast3r_jax.models.endofast3r import EndoFASt3r
+from endofast3r_jax.models.flow import NUM_SCALES as NUM_FLOW_SCALES
 from endofast3r_jax.resize import resize_bilinear
 
 Params = dict[str, Any]
@@ -75,47 +76,71 @@ def _freeze_except(params: Params, trained: tuple[str, ...]) -> Params:
   return {k: (v if k in trained else jax.lax.stop_gradient(v)) for k, v in params.items()}
 
 
+def _sources(frames: jnp.ndarray) -> jnp.ndarray:
+  """[B, F, H, W, C] -> the source frames stacked source-major, [n = F - 1, B, H, W, C]."""
+  return jnp.moveaxis(frames[:, 1:], 1, 0)
+
+
+def _merge(x: jnp.ndarray, axes: int = 2) -> jnp.ndarray:
+  """Merge the leading ``axes`` axes into one batch axis."""
+  return x.reshape((-1,) + x.shape[axes:])
+
+
 def _apply_flow_net(model: EndoFASt3r, params: Params, batch_stats: Params, method, source,
-                    target, train: bool) -> tuple[tuple[jnp.ndarray, ...], Params]:
-  """One flow-net call; in training mode its BatchNorm statistics advance (torch momentum)."""
+                    target, train: bool, calls: int) -> tuple[tuple[jnp.ndarray, ...], Params]:
+  """``calls`` flow-net calls stacked along the batch; in training mode each call gets its own
+  BatchNorm statistics and the running averages advance once per call, in stacking order."""
   if not train:
     return model.apply(_variables(params, batch_stats), source, target, train=False,
-                       method=method), batch_stats
+                       calls=calls, method=method), batch_stats
   out, updated = model.apply(_variables(params, batch_stats), source, target, train=True,
-                             method=method, mutable=['batch_stats'])
+                             calls=calls, method=method, mutable=['batch_stats'])
   return out, {**batch_stats, **updated['batch_stats']}
 
 
 def _correspondence(model: EndoFASt3r, params: Params, batch_stats: Params, frames, frames_aug,
-                    *, train_flow: bool, train_appearance: bool, loss_cfg) -> tuple[list, Params]:
-  """Flow, registration, occlusion mask and calibrated target for every source frame.
+                    num_scales: int, *, train_flow: bool, train_appearance: bool,
+                    loss_cfg) -> tuple[dict, Params]:
+  """Flow, registration, occlusion mask and calibrated target of every source frame.
 
   Per source f, in the reference's call order (forward flow, reverse flow, appearance flow):
   - flow_s = OF(aug_f, aug_0), upsampled; registration_s = warp of the raw I_f by flow_s↑;
   - mask = splat count of OF(aug_0, aug_f)_0↑ > threshold (scale 0 only, no gradient);
   - AF_s = AF(registration_0, I_0); refined_s = clip(AF_s↑ · mask + I_0, 0, 1).
+
+  All sources go through each network in one call that stacks the reference's separate calls
+  (OF: forward_f, reverse_f for each f in turn; AF: one per f), with per-call BatchNorm, so
+  the compiled graph holds each network once. Returns source-major stacks: 'flow' (per scale
+  [n, B, h, w, 2]), 'mask' [n, B, H, W, 1], and 'registration', 'transform_high', 'refined'
+  [S, n, B, H, W, 3].
   """
   size = frames.shape[2:4]
   target, target_aug = frames[:, 0], frames_aug[:, 0]
+  sources, sources_aug = _sources(frames), _sources(frames_aug)
+  n, batch = sources.shape[:2]
+  targets_aug = jnp.broadcast_to(target_aug, sources_aug.shape)
+  flows, batch_stats = _apply_flow_net(
+      model, params, batch_stats, EndoFASt3r.flow,
+      _merge(jnp.stack([sources_aug, targets_aug], axis=1), 3),
+      _merge(jnp.stack([targets_aug, sources_aug], axis=1), 3), train_flow, calls=2 * n)
+  flows = [f.reshape((n, 2, batch) + f.shape[1:]) for f in flows[:num_scales]]
+  forward = [f[:, 0] for f in flows]
+  flow_high = jnp.stack([_upsample(_merge(f), size) for f in forward])
   align = bool(loss_cfg.flow_align_corners)
-  per_source = []
-  for f in range(1, frames.shape[1]):
-    source, source_aug = frames[:, f], frames_aug[:, f]
-    flows, batch_stats = _apply_flow_net(model, params, batch_stats, EndoFASt3r.flow,
-                                         source_aug, target_aug, train_flow)
-    reverse, batch_stats = _apply_flow_net(model, params, batch_stats, EndoFASt3r.flow,
-                                           target_aug, source_aug, train_flow)
-    registration = [geometry.warp_by_flow(source, _upsample(flow, size), align_corners=align)
-                    for flow in flows]
-    mask = jax.lax.stop_gradient(geometry.occlusion_mask(_upsample(reverse[0], size),
-                                                         loss_cfg.occlusion_threshold))
-    transforms, batch_stats = _apply_flow_net(model, params, batch_stats, EndoFASt3r.appearance,
-                                              registration[0], target, train_appearance)
-    transforms_high = [_upsample(t, size) for t in transforms]
-    refined = [jnp.clip(t * mask + target, 0.0, 1.0) for t in transforms_high]
-    per_source.append({'flow': flows, 'registration': registration, 'mask': mask,
-                       'transform_high': transforms_high, 'refined': refined})
-  return per_source, batch_stats
+  registration = geometry.warp_by_flow(
+      _merge(jnp.broadcast_to(sources, (num_scales,) + sources.shape), 3), _merge(flow_high),
+      align_corners=align).reshape((num_scales, n) + target.shape)
+  mask = jax.lax.stop_gradient(geometry.occlusion_mask(
+      _upsample(_merge(flows[0][:, 1]), size), loss_cfg.occlusion_threshold))
+  mask = mask.reshape((n, batch) + mask.shape[1:])
+  transforms, batch_stats = _apply_flow_net(
+      model, params, batch_stats, EndoFASt3r.appearance, _merge(registration[0]),
+      _merge(jnp.broadcast_to(target, sources.shape)), train_appearance, calls=n)
+  transform_high = jnp.stack([_upsample(t, size) for t in transforms[:num_scales]])
+  transform_high = transform_high.reshape((num_scales, n) + target.shape)
+  refined = jnp.clip(transform_high * mask + target, 0.0, 1.0)
+  return {'flow': forward, 'registration': registration, 'mask': mask,
+          'transform_high': transform_high, 'refined': refined}, batch_stats
 
 
 def _check_scales(loss_cfg, available: int) -> int:
@@ -123,6 +148,15 @@ def _check_scales(loss_cfg, available: int) -> int:
   if not 1 <= num_scales <= available:
     raise ValueError(f'loss.num_scales = {num_scales}, but the networks give {available} scales')
   return num_scales
+
+
+def _grouped_reprojection(preds: jnp.ndarray, targets: jnp.ndarray, mask: jnp.ndarray,
+                          loss_cfg) -> jnp.ndarray:
+  """reprojection_loss of every (scale, source) pair of [S, n, B, H, W, C] stacks, [S, n]."""
+  num_scales, n = preds.shape[:2]
+  masks = jnp.broadcast_to(mask, (num_scales,) + mask.shape)
+  return losses.reprojection_losses(_merge(preds), _merge(targets), _merge(masks),
+                                    loss_cfg.ssim_weight).reshape(num_scales, n)
 
 
 # ------------------------------------------------------------------------------------ phase 1
@@ -138,22 +172,19 @@ def flow_phase_loss(params: Params, batch_stats: Params, batch: dict, rng: jax.A
   del rng  # the flow nets have no dropout
   frames, frames_aug = _frames(batch)
   params = _freeze_except(params, ('optical_flow',))
-  per_source, new_stats = _correspondence(model, params, batch_stats, frames, frames_aug,
-                                          train_flow=True, train_appearance=False,
-                                          loss_cfg=loss_cfg)
-  num_scales = _check_scales(loss_cfg, len(per_source[0]['flow']))
+  num_scales = _check_scales(loss_cfg, NUM_FLOW_SCALES)
+  corr, new_stats = _correspondence(model, params, batch_stats, frames, frames_aug, num_scales,
+                                    train_flow=True, train_appearance=False, loss_cfg=loss_cfg)
   colors = image_pyramid(frames[:, 0], num_scales)
-  n = len(per_source)
+  n = corr['mask'].shape[0]
+  reprojection = _grouped_reprojection(corr['registration'],
+                                       jax.lax.stop_gradient(corr['refined']), corr['mask'],
+                                       loss_cfg)
   metrics, total = {}, 0.0
   rep_sum, smooth_sum = 0.0, 0.0
-  reprojection = losses.reprojection_losses(
-      [src['registration'][s] for s in range(num_scales) for src in per_source],
-      [jax.lax.stop_gradient(src['refined'][s]) for s in range(num_scales) for src in per_source],
-      [src['mask'] for _ in range(num_scales) for src in per_source],
-      loss_cfg.ssim_weight).reshape(num_scales, n)
   for s in range(num_scales):
     rep = reprojection[s].sum() / n
-    smooth = sum(losses.flow_smoothness(src['flow'][s], colors[s]) for src in per_source) / n
+    smooth = sum(losses.flow_smoothness(flow, colors[s]) for flow in corr['flow'][s]) / n
     loss_s = rep + loss_cfg.flow_smoothness_weight * smooth / 2**s
     metrics[f'loss/scale_{s}'] = loss_s
     rep_sum, smooth_sum, total = rep_sum + rep, smooth_sum + smooth, total + loss_s
@@ -162,11 +193,10 @@ def flow_phase_loss(params: Params, batch_stats: Params, batch: dict, rng: jax.A
       'loss': total,
       'reprojection': rep_sum / num_scales,
       'flow_smoothness': smooth_sum / num_scales,
-      'visible_fraction': sum(src['mask'].mean() for src in per_source) / n,
+      'visible_fraction': corr['mask'].mean(),
   })
-  first = per_source[0]
-  outputs = {'flow0': first['flow'][0], 'registration0': first['registration'][0],
-             'mask': first['mask']}
+  outputs = {'flow0': corr['flow'][0][0], 'registration0': corr['registration'][0, 0],
+             'mask': corr['mask'][0]}
   return total, {'metrics': metrics, 'batch_stats': new_stats, 'outputs': outputs}
 
 
@@ -183,7 +213,8 @@ def main_phase_loss(params: Params, batch_stats: Params, batch: dict, rng: jax.A
 
   where warp_f,s samples the raw I_f (bilinear, border, align_corners=True) at the projection
   of disp_s↑ (full resolution) through K, K⁻¹ and T_f = pose(view1 = f, view2 = 0), used
-  directly as cam_T_cam for both sources (no inversion for f = −1).
+  directly as cam_T_cam for both sources (no inversion for f = −1). The pose network sees all
+  sources in one call (it has no batch statistics, so this equals one call per source).
   """
   frames, frames_aug = _frames(batch)
   K, K_inv = jnp.asarray(batch['K']), jnp.asarray(batch['K_inv'])
@@ -194,37 +225,37 @@ def main_phase_loss(params: Params, batch_stats: Params, batch: dict, rng: jax.A
   variables = _variables(params, batch_stats)
   disps = model.apply(variables, frames_aug[:, 0], train=True, method=EndoFASt3r.disparities,
                       rngs={'dropout': depth_rng})
-  poses = [model.apply(variables, frames_aug[:, f], frames_aug[:, 0], train=True,
-                       method=EndoFASt3r.relative_pose,
-                       rngs={'dropout': jax.random.fold_in(pose_rng, f)})
-           for f in range(1, frames.shape[1])]
-  per_source, new_stats = _correspondence(model, params, batch_stats, frames, frames_aug,
-                                          train_flow=False, train_appearance=True,
-                                          loss_cfg=loss_cfg)
   num_scales = _check_scales(loss_cfg, len(disps))
+  sources, sources_aug = _sources(frames), _sources(frames_aug)
+  n, batch_size = sources.shape[:2]
+  poses = model.apply(variables, _merge(sources_aug),
+                      _merge(jnp.broadcast_to(frames_aug[:, 0], sources_aug.shape)), train=True,
+                      method=EndoFASt3r.relative_pose, rngs={'dropout': pose_rng})
+  poses = poses.reshape(n, batch_size, 4, 4)
+  corr, new_stats = _correspondence(model, params, batch_stats, frames, frames_aug, num_scales,
+                                    train_flow=False, train_appearance=True, loss_cfg=loss_cfg)
   colors = image_pyramid(frames[:, 0], num_scales)
-  n = len(per_source)
+  depths = jnp.stack([geometry.disp_to_depth(_upsample(disps[s], size), model.min_depth,
+                                             model.max_depth)[1] for s in range(num_scales)])
+  every = (num_scales, n, batch_size)
+  warped = geometry.warp_by_depth(
+      _merge(jnp.broadcast_to(sources, every + sources.shape[2:]), 3),
+      _merge(jnp.broadcast_to(depths[:, None], every + depths.shape[2:]), 3),
+      jnp.tile(K, (num_scales * n, 1, 1)), jnp.tile(K_inv, (num_scales * n, 1, 1)),
+      _merge(jnp.broadcast_to(poses, every + (4, 4)), 3)).reshape(every + sources.shape[2:])
+  reprojection = _grouped_reprojection(warped, corr['refined'], corr['mask'], loss_cfg)
   terms = {'reprojection': 0.0, 'transform_constraint': 0.0, 'transform_smoothness': 0.0,
            'disparity_smoothness': 0.0}
   metrics, total = {}, 0.0
-  depths = [geometry.disp_to_depth(_upsample(disps[s], size), model.min_depth,
-                                   model.max_depth)[1] for s in range(num_scales)]
-  warped = [[geometry.warp_by_depth(frames[:, f], depths[s], K, K_inv, T)
-             for f, T in enumerate(poses, start=1)] for s in range(num_scales)]
-  reprojection = losses.reprojection_losses(
-      [warped[s][i] for s in range(num_scales) for i in range(n)],
-      [src['refined'][s] for s in range(num_scales) for src in per_source],
-      [src['mask'] for _ in range(num_scales) for src in per_source],
-      loss_cfg.ssim_weight).reshape(num_scales, n)
+  registration = jax.lax.stop_gradient(corr['registration'])
   for s in range(num_scales):
     rep = reprojection[s].sum()
     ax = rs = 0.0
-    for src in per_source:
-      mask = src['mask']
-      ax += losses.transform_constraint(src['refined'][s],
-                                        jax.lax.stop_gradient(src['registration'][0]), mask)
-      rs += losses.transform_smoothness(src['transform_high'][s], frames[:, 0],
-                                        jax.lax.stop_gradient(src['registration'][s]), mask)
+    for i in range(n):
+      mask = corr['mask'][i]
+      ax += losses.transform_constraint(corr['refined'][s, i], registration[0, i], mask)
+      rs += losses.transform_smoothness(corr['transform_high'][s, i], frames[:, 0],
+                                        registration[s, i], mask)
     smooth = losses.disparity_smoothness(disps[s], colors[s])
     loss_s = (rep / n + loss_cfg.transform_constraint_weight * ax / n
               + loss_cfg.transform_smoothness_weight * rs / n
@@ -237,13 +268,12 @@ def main_phase_loss(params: Params, batch_stats: Params, batch: dict, rng: jax.A
   metrics.update({name: value / num_scales for name, value in terms.items()})
   metrics.update({
       'loss': total,
-      'visible_fraction': sum(src['mask'].mean() for src in per_source) / n,
-      'translation_norm': jnp.mean(jnp.stack([jnp.linalg.norm(T[:, :3, 3], axis=-1)
-                                              for T in poses])),
+      'visible_fraction': corr['mask'].mean(),
+      'translation_norm': jnp.linalg.norm(poses[..., :3, 3], axis=-1).mean(),
   })
-  outputs = {'disp0': disps[0], 'depth0': depths[0], 'warped0': warped[0][0],
-             'refined0': per_source[0]['refined'][0], 'mask': per_source[0]['mask'],
-             'poses': jnp.stack(poses, axis=1)}
+  outputs = {'disp0': disps[0], 'depth0': depths[0], 'warped0': warped[0, 0],
+             'refined0': corr['refined'][0, 0], 'mask': corr['mask'][0],
+             'poses': jnp.moveaxis(poses, 0, 1)}
   return total, {'metrics': metrics, 'batch_stats': new_stats, 'outputs': outputs}
 
 

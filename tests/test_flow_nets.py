@@ -116,6 +116,34 @@ def test_batchnorm_train_mode_matches_torch_running_stats(rng):
                              rtol=1e-5)
 
 
+def test_stacked_calls_equal_successive_torch_calls(rng):
+  """calls=2 on [x1; x2] = torch's two training-mode calls on x1 then x2: each half with its
+  own batch statistics, and every BN's running averages advanced twice, in that order."""
+  ref = _hf_resnet18(6).train()
+  x1, x2 = (rng.random((2, H, W, 6), dtype=np.float32) for _ in range(2))
+  model = ResNetEncoder(num_input_images=2)
+  variables = _encoder_variables(model, _hf_to_torchvision(ref.state_dict()), 2, x1)
+  ours, updated = model.apply(variables, jnp.concatenate([x1, x2]), train=True, calls=2,
+                              mutable=['batch_stats'])
+  expected = [_hf_features(ref, x)[-1] for x in (x1, x2)]
+  np.testing.assert_allclose(np.asarray(ours[-1]), np.concatenate(expected), atol=1e-4,
+                             rtol=1e-4)
+  torch_stats = _hf_to_torchvision(ref.state_dict())
+  ours_stats = updated['batch_stats']
+  for name, torch_name in (('bn1', 'bn1'), ('layer4_1/bn2', 'layer4.1.bn2'),
+                           ('layer2_0/downsample_bn', 'layer2.0.downsample.1')):
+    node = ours_stats
+    for part in name.split('/'):
+      node = node[part]
+    np.testing.assert_allclose(node['mean'], torch_stats[f'encoder.{torch_name}.running_mean'],
+                               atol=1e-6, err_msg=name)
+    np.testing.assert_allclose(node['var'], torch_stats[f'encoder.{torch_name}.running_var'],
+                               rtol=1e-5, err_msg=name)
+  with pytest.raises(ValueError, match='does not split into 3 calls'):
+    model.apply(variables, jnp.concatenate([x1, x2]), train=True, calls=3,
+                mutable=['batch_stats'])
+
+
 def test_conv1_duplicate_and_halve_from_one_image_weights(rng):
   """A 3-channel (ImageNet) conv1 in a 2-image encoder acts on the mean of the two images."""
   ref = _hf_resnet18(3)

@@ -67,6 +67,18 @@ def test_ms_ssim_identical_images_and_size_check(rng):
     losses.ms_ssim(x[:, :80], x[:, :80])
 
 
+def test_reflect_filter_matrix_is_reflect_pad_then_valid_filter(rng):
+  kernel = losses.gaussian_kernel(1.5)
+  for size in (6, 11, 40):
+    signal = rng.standard_normal(size).astype(np.float32)
+    padded = np.pad(signal.astype(np.float64), 5, mode='reflect')
+    expected = np.correlate(padded, kernel.astype(np.float64), mode='valid')
+    matrix = losses.reflect_filter_matrix(size, tuple(float(w) for w in kernel))
+    np.testing.assert_allclose(matrix @ signal, expected, atol=1e-6)
+  with pytest.raises(ValueError, match='more than 5 samples'):
+    losses.reflect_filter_matrix(5, tuple(float(w) for w in kernel))
+
+
 def test_check_grads_on_ms_ssim(rng):
   x, y = _natural_pair(rng, 1, 96, 96)
   f = jax.jit(lambda a: losses.ms_ssim(a, jnp.asarray(y[..., :1])))

@@ -50,9 +50,9 @@ class TinyFlow(nn.Module):
   kind: str
 
   @nn.compact
-  def __call__(self, source, target, train: bool = False):
+  def __call__(self, source, target, train: bool = False, calls: int = 1):
     x = nn.Conv(8, (3, 3), strides=(2, 2))(jnp.concatenate([source, target], -1))
-    x = nn.relu(BatchNorm(name='bn')(x, train))
+    x = nn.relu(BatchNorm(name='bn')(x, train, calls))
     channels = 2 if self.kind == 'optical_flow' else 3
     outs = []
     for s in range(4):

@@ -61,15 +61,17 @@ class EndoFASt3r(nn.Module):
     prep = self.pose_preprocess or (lambda x: 2.0 * x - 1.0)
     return self.pose(prep(view1_01), prep(view2_01), train=train)['pose']
 
-  def flow(self, source: jnp.ndarray, target: jnp.ndarray,
-           train: bool = False) -> tuple[jnp.ndarray, ...]:
-    """Optical flow (dy, dx) that samples ``source`` onto ``target``, 4 scales."""
-    return self.optical_flow(source, target, train=train)
+  def flow(self, source: jnp.ndarray, target: jnp.ndarray, train: bool = False,
+           calls: int = 1) -> tuple[jnp.ndarray, ...]:
+    """Optical flow (dy, dx) that samples ``source`` onto ``target``, 4 scales; the batch
+    may stack ``calls`` independent calls (their own BatchNorm statistics)."""
+    return self.optical_flow(source, target, train=train, calls=calls)
 
-  def appearance(self, registration: jnp.ndarray, target: jnp.ndarray,
-                 train: bool = False) -> tuple[jnp.ndarray, ...]:
-    """Additive appearance flow (tanh) from (registered source, target), 4 scales."""
-    return self.appearance_flow(registration, target, train=train)
+  def appearance(self, registration: jnp.ndarray, target: jnp.ndarray, train: bool = False,
+                 calls: int = 1) -> tuple[jnp.ndarray, ...]:
+    """Additive appearance flow (tanh) from (registered source, target), 4 scales; ``calls``
+    as in :meth:`flow`."""
+    return self.appearance_flow(registration, target, train=train, calls=calls)
 
   def __call__(self, frames: jnp.ndarray, train: bool = False) -> dict[str, Any]:
     """All four networks on frames [B, F, H, W, 3] (frame 0 the target, 1 a source): used to

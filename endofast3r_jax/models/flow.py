@@ -100,7 +100,9 @@ class FlowNet(nn.Module):
 
   The encoder sees concat([source, target]) along channels, the reference's input order for
   both the optical-flow net (source f, target 0) and the appearance-flow net
-  (registration, target 0). Params ``encoder`` / ``decoder``; BN stats under ``encoder``.
+  (registration, target 0). ``calls``: the batch stacks that many independent calls, each
+  with its own BatchNorm statistics in training (see ``resnet.BatchNorm``). Params
+  ``encoder`` / ``decoder``; BN stats under ``encoder``.
   """
   kind: str
   num_layers: int = 18
@@ -109,8 +111,8 @@ class FlowNet(nn.Module):
   dtype: Any = None
 
   @nn.compact
-  def __call__(self, source: jnp.ndarray, target: jnp.ndarray,
-               train: bool = False) -> tuple[jnp.ndarray, ...]:
+  def __call__(self, source: jnp.ndarray, target: jnp.ndarray, train: bool = False,
+               calls: int = 1) -> tuple[jnp.ndarray, ...]:
     if source.shape != target.shape or source.ndim != 4:
       raise ValueError(f'FlowNet({self.kind}): source {source.shape} and target {target.shape} '
                        'must both be [B, H, W, 3]')
@@ -120,7 +122,7 @@ class FlowNet(nn.Module):
                        f'got {height}x{width}')
     x = jnp.concatenate([source, target], axis=-1)
     features = ResNetEncoder(self.num_layers, num_input_images=2, base_width=self.encoder_width,
-                             dtype=self.dtype, name='encoder')(x, train)
+                             dtype=self.dtype, name='encoder')(x, train, calls)
     return FlowDecoder(self.kind, tuple(self.decoder_channels), dtype=self.dtype,
                        name='decoder')(features)
 

@@ -26,33 +26,40 @@ class BatchNorm(nn.Module):
 
   Training normalises with the biased batch variance but, like torch, updates the running
   variance with the unbiased one (n / (n − 1)); Flax's own BatchNorm uses the biased one.
-  Params ``scale``/``bias``; batch_stats ``mean``/``var``.
+  ``calls`` > 1 says the batch stacks that many equal, independent calls: in training each
+  is normalised with its own statistics and the running averages advance once per call, in
+  order, exactly as that many successive torch calls would. Params ``scale``/``bias``;
+  batch_stats ``mean``/``var``.
   """
   momentum: float = 0.9
   epsilon: float = 1e-5
   dtype: Any = None
 
   @nn.compact
-  def __call__(self, x: jnp.ndarray, train: bool = False) -> jnp.ndarray:
+  def __call__(self, x: jnp.ndarray, train: bool = False, calls: int = 1) -> jnp.ndarray:
     features = x.shape[-1]
     scale = self.param('scale', nn.initializers.ones, (features,))
     bias = self.param('bias', nn.initializers.zeros, (features,))
     ra_mean = self.variable('batch_stats', 'mean', jnp.zeros, (features,), jnp.float32)
     ra_var = self.variable('batch_stats', 'var', jnp.ones, (features,), jnp.float32)
-    x32 = x.astype(jnp.float32)
+    if x.shape[0] % calls:
+      raise ValueError(f'BatchNorm: batch {x.shape[0]} does not split into {calls} calls')
+    x32 = x.astype(jnp.float32).reshape((calls, x.shape[0] // calls) + x.shape[1:])
     if train:
-      axes = tuple(range(x.ndim - 1))
-      mean = x32.mean(axis=axes)
-      var = jnp.square(x32 - mean).mean(axis=axes)
+      axes = tuple(range(1, x32.ndim - 1))
+      mean = x32.mean(axis=axes, keepdims=True)
+      var = jnp.square(x32 - mean).mean(axis=axes, keepdims=True)
       if not self.is_initializing():
-        count = x32.size // features
-        unbiased = var * (count / max(count - 1, 1))
-        ra_mean.value = self.momentum * ra_mean.value + (1 - self.momentum) * mean
-        ra_var.value = self.momentum * ra_var.value + (1 - self.momentum) * unbiased
+        count = x32[0].size // features
+        unbiased = var.reshape(calls, features) * (count / max(count - 1, 1))
+        for call in range(calls):
+          ra_mean.value = (self.momentum * ra_mean.value
+                           + (1 - self.momentum) * mean.reshape(calls, features)[call])
+          ra_var.value = self.momentum * ra_var.value + (1 - self.momentum) * unbiased[call]
     else:
       mean, var = ra_mean.value, ra_var.value
     y = (x32 - mean) * (scale * jax.lax.rsqrt(var + self.epsilon)) + bias
-    return y.astype(self.dtype or x.dtype)
+    return y.reshape(x.shape).astype(self.dtype or x.dtype)
 
 
 def _conv(features: int, kernel: int, stride: int, name: str, dtype: Any) -> nn.Conv:
@@ -68,21 +75,22 @@ class BasicBlock(nn.Module):
   dtype: Any = None
 
   @nn.compact
-  def __call__(self, x: jnp.ndarray, train: bool = False) -> jnp.ndarray:
+  def __call__(self, x: jnp.ndarray, train: bool = False, calls: int = 1) -> jnp.ndarray:
     y = _conv(self.features, 3, self.stride, 'conv1', self.dtype)(x)
-    y = nn.relu(BatchNorm(dtype=self.dtype, name='bn1')(y, train))
+    y = nn.relu(BatchNorm(dtype=self.dtype, name='bn1')(y, train, calls))
     y = _conv(self.features, 3, 1, 'conv2', self.dtype)(y)
-    y = BatchNorm(dtype=self.dtype, name='bn2')(y, train)
+    y = BatchNorm(dtype=self.dtype, name='bn2')(y, train, calls)
     if self.stride != 1 or x.shape[-1] != self.features:
       x = _conv(self.features, 1, self.stride, 'downsample_conv', self.dtype)(x)
-      x = BatchNorm(dtype=self.dtype, name='downsample_bn')(x, train)
+      x = BatchNorm(dtype=self.dtype, name='downsample_bn')(x, train, calls)
     return nn.relu(y + x)
 
 
 class ResNetEncoder(nn.Module):
   """ResNet-18 features [64 @ H/2, 64 @ H/4, 128 @ H/8, 256 @ H/16, 512 @ H/32].
 
-  ``num_input_images`` images arrive stacked along channels: x [B, H, W, 3·n].
+  ``num_input_images`` images arrive stacked along channels: x [B, H, W, 3·n]. ``calls``:
+  the batch stacks that many independent calls (see :class:`BatchNorm`).
   """
   num_layers: int = 18
   num_input_images: int = 1
@@ -90,7 +98,8 @@ class ResNetEncoder(nn.Module):
   dtype: Any = None
 
   @nn.compact
-  def __call__(self, x: jnp.ndarray, train: bool = False) -> tuple[jnp.ndarray, ...]:
+  def __call__(self, x: jnp.ndarray, train: bool = False,
+               calls: int = 1) -> tuple[jnp.ndarray, ...]:
     if self.num_layers not in RESNET_STAGES:
       raise ValueError(f'ResNetEncoder: num_layers {self.num_layers} not supported '
                        f'(have {sorted(RESNET_STAGES)})')
@@ -99,13 +108,13 @@ class ResNetEncoder(nn.Module):
                        f'got {x.shape}')
     channels = [c * self.base_width // ENCODER_CHANNELS[0] for c in ENCODER_CHANNELS]
     y = _conv(channels[0], 7, 2, 'conv1', self.dtype)(x)
-    y = nn.relu(BatchNorm(dtype=self.dtype, name='bn1')(y, train))
+    y = nn.relu(BatchNorm(dtype=self.dtype, name='bn1')(y, train, calls))
     features = [y]
     y = nn.max_pool(y, (3, 3), (2, 2), padding=((1, 1), (1, 1)))
     for stage, blocks in enumerate(RESNET_STAGES[self.num_layers]):
       width = channels[stage + 1]
       for j in range(blocks):
         stride = 2 if (stage > 0 and j == 0) else 1
-        y = BasicBlock(width, stride, dtype=self.dtype, name=f'layer{stage + 1}_{j}')(y, train)
+        y = BasicBlock(width, stride, dtype=self.dtype, name=f'layer{stage + 1}_{j}')(y, train, calls)
       features.append(y)
     return tuple(features)

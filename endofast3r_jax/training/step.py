@@ -57,7 +57,10 @@ def _all_finite(leaves: list[jax.Array]) -> jax.Array:
 
 
 def _select(ok: jax.Array, new: PyTree, old: PyTree) -> PyTree:
-  return jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, old)
+  # One conditional instead of a jnp.where per leaf: with a where on each of the thousands of
+  # param and optimizer-state leaves, XLA's CPU compile of the demo step took ~6 minutes
+  # instead of seconds (benchmarks/train_step.py reports the compile time).
+  return jax.lax.cond(ok, lambda: new, lambda: old)
 
 
 def _run_phase(phase: Phase, lr: jax.Array, params: PyTree, batch_stats: PyTree,

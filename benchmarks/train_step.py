@@ -1,13 +1,15 @@
 r"""Train-step cost at the paper's full configuration, on whatever device is present.
 
-    python benchmarks/train_step.py [--steps 3] [--batch 4] [--config configs/scared.py]
+    python benchmarks/train_step.py [--steps 3] [--batch 4] [--bf16] [--remat] [--compile-only]
 
 Batch 4 of 256x320 frames (F = 3), Depth Anything V2 Small + DoMoRA, Reloc3r-512 (ViT-L
 encoder, ViT-B decoder at 400x512) + DoMoRA with the Reloc3rX head, the AF-SfMLearner flow
 nets, random weights. Reports the compile time, the median step time, the peak device memory
-(where the backend reports it), the FLOPs of one step from XLA's cost analysis and the
-achieved FLOP/s against a float32 matmul peak measured in the same run. Slow on CPU: lower
-``--steps``.
+(where the backend reports it; the host's peak RSS on CPU), XLA's buffer assignment (arguments,
+outputs, temporaries), the FLOPs of one step from XLA's cost analysis and the
+achieved FLOP/s against a float32 matmul peak measured in the same run. Slow on CPU: use
+``--steps 0`` (time the first step itself) or ``--compile-only`` (compile, FLOPs and buffer
+sizes where the step would not fit in memory).
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import statistics
 import sys
 import time
@@ -45,6 +48,27 @@ def matmul_peak(n: int, repeats: int = 5) -> float:
   return 2 * n**3 / best
 
 
+def buffer_sizes_gib(compiled) -> dict[str, float] | None:
+  """XLA's buffer assignment of the compiled step (GiB); temp is the live scratch peak."""
+  memory = compiled.memory_analysis()
+  if memory is None:
+    return None
+  return {name: round(getattr(memory, f'{name}_size_in_bytes') / 2**30, 2)
+          for name in ('argument', 'output', 'temp', 'generated_code')}
+
+
+def time_steps(compiled, state, batch, steps: int) -> tuple[float, dict]:
+  """Median seconds per step over ``steps`` steps after a warm-up (the first step if 0)."""
+  times = []
+  for i in range(max(steps, 1) + (steps > 0)):
+    t = time.perf_counter()
+    state, metrics, _ = compiled(state, batch)
+    jax.block_until_ready(metrics)
+    if steps == 0 or i > 0:
+      times.append(time.perf_counter() - t)
+  return statistics.median(times), metrics
+
+
 def synthetic_batch(config, batch: int) -> dict[str, np.ndarray]:
   rng = np.random.default_rng(0)
   h, w, f = config.data.height, config.data.width, len(config.data.frame_ids)
@@ -56,7 +80,10 @@ def synthetic_batch(config, batch: int) -> dict[str, np.ndarray]:
 
 def main() -> None:
   parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
-  parser.add_argument('--steps', type=int, default=3, help='timed steps after the first (3)')
+  parser.add_argument('--steps', type=int, default=3,
+                      help='timed steps after a warm-up one (3); 0 times the first step')
+  parser.add_argument('--compile-only', action='store_true',
+                      help='stop after the compile: FLOPs and XLA buffer sizes, no step')
   parser.add_argument('--batch', type=int, default=4, help='global batch (4, the paper)')
   parser.add_argument('--matmul', type=int, default=4096, help='peak matmul size (4096)')
   parser.add_argument('--bf16', action='store_true', help='bfloat16 frozen-backbone compute')
@@ -99,28 +126,26 @@ def main() -> None:
   cost = cost[0] if isinstance(cost, (list, tuple)) else cost
   flops = float(cost.get('flops', float('nan')))
 
-  state, metrics, _ = compiled(state, batch)
-  jax.block_until_ready(metrics)
-  times = []
-  for _ in range(args.steps):
-    t = time.perf_counter()
-    state, metrics, _ = compiled(state, batch)
-    jax.block_until_ready(metrics)
-    times.append(time.perf_counter() - t)
-  step_s = statistics.median(times)
-  peak = matmul_peak(args.matmul)
-  mem = jax.devices()[0].memory_stats() or {}
   result = {
       'device': f'{jax.device_count()} x {jax.devices()[0].device_kind}',
       'batch': args.batch, 'backbone_dtype': config.precision.backbone_dtype,
       'remat': config.precision.remat, 'compile_s': round(compile_s, 1),
-      'step_s_median': round(step_s, 3), 'steps_timed': args.steps,
-      'peak_memory_gib': (round(mem['peak_bytes_in_use'] / 2**30, 2)
-                          if 'peak_bytes_in_use' in mem else None),
-      'flops_per_step': flops, 'achieved_flops_per_s': flops / step_s,
-      'matmul_peak_flops_per_s': peak, 'fraction_of_matmul_peak': flops / step_s / peak,
-      'main_loss': float(metrics['main/loss']), 'flow_loss': float(metrics['flow/loss']),
+      'xla_buffers_gib': buffer_sizes_gib(compiled), 'flops_per_step': flops,
   }
+  print('compiled:', json.dumps(result), flush=True)
+  if not args.compile_only:
+    step_s, metrics = time_steps(compiled, state, batch, args.steps)
+    peak = matmul_peak(args.matmul)
+    mem = jax.devices()[0].memory_stats() or {}
+    result.update({
+        'step_s_median': round(step_s, 3), 'steps_timed': max(args.steps, 1),
+        'peak_memory_gib': (round(mem['peak_bytes_in_use'] / 2**30, 2)
+                            if 'peak_bytes_in_use' in mem else None),
+        'host_peak_rss_gib': round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, 2),
+        'achieved_flops_per_s': flops / step_s,
+        'matmul_peak_flops_per_s': peak, 'fraction_of_matmul_peak': flops / step_s / peak,
+        'main_loss': float(metrics['main/loss']), 'flow_loss': float(metrics['flow/loss']),
+    })
   print(json.dumps(result, indent=1))
 
 

@@ -132,6 +132,11 @@ def get_config() -> ml_collections.ConfigDict:
       # normalised by size - 1, zero flow = identity); False = what the released code does under
       # PyTorch >= 1.3 (grid_sample's default). docs/objective.md.
       'flow_align_corners': True,
+      # Pose-network inputs. 'reference': Reloc3rX(view1 = source f, view2 = target) for every
+      # source, used as is (Endo-FASt3r). 'temporal': Monodepth2's order, the earlier frame
+      # first and the result inverted for sources after the target, so one forward motion has
+      # one sign (what a pose head trained from random weights can learn first).
+      'pose_input_order': 'reference',
   })
 
   # ---------------------------------------------------------------- optimisation

@@ -20,12 +20,14 @@ Networks see ``frames_aug``; warping and losses use the raw ``frames``.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import chex
 import jax
 import jax.numpy as jnp
 import ml_collections
+import numpy as np
 
 from endofast3r_jax import geometry, losses
 from endofast3r_jax.models.endofast3r import EndoFASt3r
@@ -150,6 +152,19 @@ def _check_scales(loss_cfg, available: int) -> int:
   return num_scales
 
 
+def _later_sources(loss_cfg, frame_ids: Sequence[int], num_sources: int) -> np.ndarray:
+  """Static bool [n]: the sources whose pose is predicted target-first and then inverted."""
+  order = loss_cfg.get('pose_input_order', 'reference')
+  if order == 'reference':
+    return np.zeros(num_sources, bool)
+  if order != 'temporal':
+    raise ValueError(f"loss.pose_input_order must be 'reference' or 'temporal', got {order!r}")
+  if len(frame_ids) != num_sources + 1 or frame_ids[0] != 0:
+    raise ValueError(f'frame_ids {tuple(frame_ids)} must be (0, sources...) for the batch\'s '
+                     f'{num_sources + 1} frames')
+  return np.asarray(frame_ids[1:]) > 0
+
+
 def _grouped_reprojection(preds: jnp.ndarray, targets: jnp.ndarray, mask: jnp.ndarray,
                           loss_cfg) -> jnp.ndarray:
   """reprojection_loss of every (scale, source) pair of [S, n, B, H, W, C] stacks, [S, n]."""
@@ -203,8 +218,8 @@ def flow_phase_loss(params: Params, batch_stats: Params, batch: dict, rng: jax.A
 # ------------------------------------------------------------------------------------ phase 2
 
 def main_phase_loss(params: Params, batch_stats: Params, batch: dict, rng: jax.Array, *,
-                    model: EndoFASt3r,
-                    loss_cfg: ml_collections.ConfigDict) -> tuple[jnp.ndarray, dict]:
+                    model: EndoFASt3r, loss_cfg: ml_collections.ConfigDict,
+                    frame_ids: Sequence[int] = (0, -1, 1)) -> tuple[jnp.ndarray, dict]:
   """The depth / pose / appearance-flow step (``compute_losses``): mean over scales s of
 
   Σ_f ⟨reproj(warp_f,s, refined_{f,s})⟩_M / n + w_ax Σ_f ⟨|refined_{f,s} − sg(reg_{f,0})|⟩_M / n
@@ -215,6 +230,10 @@ def main_phase_loss(params: Params, batch_stats: Params, batch: dict, rng: jax.A
   of disp_s↑ (full resolution) through K, K⁻¹ and T_f = pose(view1 = f, view2 = 0), used
   directly as cam_T_cam for both sources (no inversion for f = −1). The pose network sees all
   sources in one call (it has no batch statistics, so this equals one call per source).
+
+  ``loss_cfg.pose_input_order = 'temporal'`` is Monodepth2's convention instead: the earlier
+  frame is always view 1, T_f = pose(f, 0) for f < 0 and pose(0, f)⁻¹ for f > 0, so that one
+  forward motion has one sign (``frame_ids``: the batch's frame order, config.data.frame_ids).
   """
   frames, frames_aug = _frames(batch)
   K, K_inv = jnp.asarray(batch['K']), jnp.asarray(batch['K_inv'])
@@ -228,10 +247,14 @@ def main_phase_loss(params: Params, batch_stats: Params, batch: dict, rng: jax.A
   num_scales = _check_scales(loss_cfg, len(disps))
   sources, sources_aug = _sources(frames), _sources(frames_aug)
   n, batch_size = sources.shape[:2]
-  poses = model.apply(variables, _merge(sources_aug),
-                      _merge(jnp.broadcast_to(frames_aug[:, 0], sources_aug.shape)), train=True,
+  targets_aug = jnp.broadcast_to(frames_aug[:, 0], sources_aug.shape)
+  later = _later_sources(loss_cfg, frame_ids, n)
+  view1 = jnp.where(later[:, None, None, None, None], targets_aug, sources_aug)
+  view2 = jnp.where(later[:, None, None, None, None], sources_aug, targets_aug)
+  poses = model.apply(variables, _merge(view1), _merge(view2), train=True,
                       method=EndoFASt3r.relative_pose, rngs={'dropout': pose_rng})
   poses = poses.reshape(n, batch_size, 4, 4)
+  poses = jnp.where(later[:, None, None, None], geometry.invert_pose(poses), poses)
   corr, new_stats = _correspondence(model, params, batch_stats, frames, frames_aug, num_scales,
                                     train_flow=False, train_appearance=True, loss_cfg=loss_cfg)
   colors = image_pyramid(frames[:, 0], num_scales)

@@ -227,3 +227,31 @@ def test_demo_config_end_to_end(rng):
   assert disp0.shape == (2, config.data.height, config.data.width, 1)
   T = objective.predict_pose(variables, batch['frames'][:, 1], batch['frames'][:, 0], model=model)
   assert T.shape == (2, 4, 4)
+
+
+def test_temporal_pose_order_puts_the_earlier_frame_first_and_inverts_later_sources(rng):
+  config = default.get_config()
+  h, w = 96, 128
+  config.data.height, config.data.width = h, w
+  config.loss.pose_input_order = 'temporal'
+  model = _model()
+  variables = init_variables(model, jax.random.PRNGKey(0), config)
+  params = dict(variables['params'])
+  params['pose'] = jax.tree_util.tree_map(
+      lambda x: jnp.asarray(rng.normal(size=x.shape) * 50, x.dtype), params['pose'])
+  batch = _batch(rng, 2, h, w)
+  _, aux = jax.jit(lambda p: objective.main_phase_loss(
+      p, variables['batch_stats'], batch, jax.random.PRNGKey(0), model=model,
+      loss_cfg=config.loss, frame_ids=(0, -1, 1)))(params)
+  pose = lambda a, b: model.apply({'params': params}, a, b, method=EndoFASt3r.relative_pose)
+  frames = batch['frames_aug']
+  earlier = pose(frames[:, 1], frames[:, 0])  # frame -1 first: already target -> source
+  later = geometry.invert_pose(pose(frames[:, 0], frames[:, 2]))  # frame 0 first, inverted
+  poses = np.asarray(aux['outputs']['poses'])
+  assert np.abs(np.asarray(earlier) - np.eye(4)).max() > 1e-3
+  np.testing.assert_allclose(poses[:, 0], earlier, atol=1e-6)
+  np.testing.assert_allclose(poses[:, 1], later, atol=1e-6)
+  config.loss.pose_input_order = 'sideways'
+  with pytest.raises(ValueError, match='pose_input_order'):
+    objective.main_phase_loss(params, variables['batch_stats'], batch, jax.random.PRNGKey(0),
+                              model=model, loss_cfg=config.loss)

@@ -59,13 +59,19 @@ def buffer_sizes_gib(compiled) -> dict[str, float] | None:
 
 def time_steps(compiled, state, batch, steps: int) -> tuple[float, dict]:
   """Median seconds per step over ``steps`` steps after a warm-up (the first step if 0)."""
-  times = []
-  for i in range(max(steps, 1) + (steps > 0)):
+  def timed_step(state):
     t = time.perf_counter()
     state, metrics, _ = compiled(state, batch)
     jax.block_until_ready(metrics)
-    if steps == 0 or i > 0:
-      times.append(time.perf_counter() - t)
+    return state, metrics, time.perf_counter() - t
+
+  state, metrics, first = timed_step(state)
+  if steps == 0:
+    return first, metrics
+  times = []
+  for _ in range(steps):
+    state, metrics, seconds = timed_step(state)
+    times.append(seconds)
   return statistics.median(times), metrics
 
 

@@ -128,8 +128,8 @@ def _avg_pool2(x: jnp.ndarray) -> jnp.ndarray:
 
 
 def ms_ssim_per_image(x: jnp.ndarray, y: jnp.ndarray, data_range: float = 1.0, *,
-            betas: Sequence[float] = MS_SSIM_BETAS, sigma: float = 1.5, k1: float = 0.01,
-            k2: float = 0.03) -> jnp.ndarray:
+                      betas: Sequence[float] = MS_SSIM_BETAS, sigma: float = 1.5,
+                      k1: float = 0.01, k2: float = 0.03) -> jnp.ndarray:
   """Per-image MS-SSIM [B] of NHWC images, before torchmetrics' batch mean in
   ``MultiScaleStructuralSimilarityIndexMeasure(data_range=1.0)`` (normalize='relu').
 
@@ -162,15 +162,13 @@ def ms_ssim_per_image(x: jnp.ndarray, y: jnp.ndarray, data_range: float = 1.0, *
   return jnp.prod(weighted, axis=0)
 
 
-# ------------------------------------------------------------------------------------ photometric
-
-
-
 def ms_ssim(x: jnp.ndarray, y: jnp.ndarray, data_range: float = 1.0, **kwargs) -> jnp.ndarray:
   """Batch-mean MS-SSIM, torchmetrics' ``MultiScaleStructuralSimilarityIndexMeasure(data_range)``
   with its defaults (see :func:`ms_ssim_per_image`): a scalar."""
   return ms_ssim_per_image(x, y, data_range, **kwargs).mean()
 
+
+# ------------------------------------------------------------------------------------ photometric
 
 def l1_map(pred: jnp.ndarray, target: jnp.ndarray) -> jnp.ndarray:
   """Channel-mean absolute difference [B, H, W, 1]."""
@@ -213,9 +211,8 @@ def reprojection_losses(preds: jnp.ndarray, targets: jnp.ndarray, masks: jnp.nda
                                 targets.reshape((-1,) + targets.shape[2:]), data_range=1.0)
   structural = 1.0 - per_image.reshape(groups, batch).mean(axis=1)
   per_pixel = (ssim_weight * structural[:, None, None, None, None]
-               + (1.0 - ssim_weight) * jnp.abs(targets - preds).mean(axis=-1, keepdims=True))
-  axes = (1, 2, 3, 4)
-  return (per_pixel * masks).sum(axes) / jnp.maximum(masks.sum(axes), 1.0)
+               + (1.0 - ssim_weight) * l1_map(preds, targets))
+  return jax.vmap(masked_mean)(per_pixel, masks)
 
 
 # ------------------------------------------------------------------------------------ smoothness

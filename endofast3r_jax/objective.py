@@ -247,14 +247,16 @@ def main_phase_loss(params: Params, batch_stats: Params, batch: dict, rng: jax.A
   num_scales = _check_scales(loss_cfg, len(disps))
   sources, sources_aug = _sources(frames), _sources(frames_aug)
   n, batch_size = sources.shape[:2]
-  targets_aug = jnp.broadcast_to(frames_aug[:, 0], sources_aug.shape)
+  view1, view2 = sources_aug, jnp.broadcast_to(frames_aug[:, 0], sources_aug.shape)
   later = _later_sources(loss_cfg, frame_ids, n)
-  view1 = jnp.where(later[:, None, None, None, None], targets_aug, sources_aug)
-  view2 = jnp.where(later[:, None, None, None, None], sources_aug, targets_aug)
+  if later.any():
+    swap = later[:, None, None, None, None]
+    view1, view2 = jnp.where(swap, view2, view1), jnp.where(swap, view1, view2)
   poses = model.apply(variables, _merge(view1), _merge(view2), train=True,
                       method=EndoFASt3r.relative_pose, rngs={'dropout': pose_rng})
   poses = poses.reshape(n, batch_size, 4, 4)
-  poses = jnp.where(later[:, None, None, None], geometry.invert_pose(poses), poses)
+  if later.any():
+    poses = jnp.where(later[:, None, None, None], geometry.invert_pose(poses), poses)
   corr, new_stats = _correspondence(model, params, batch_stats, frames, frames_aug, num_scales,
                                     train_flow=False, train_appearance=True, loss_cfg=loss_cfg)
   colors = image_pyramid(frames[:, 0], num_scales)

@@ -57,9 +57,8 @@ def _all_finite(leaves: list[jax.Array]) -> jax.Array:
 
 
 def _select(ok: jax.Array, new: PyTree, old: PyTree) -> PyTree:
-  # One conditional instead of a jnp.where per leaf: with a where on each of the thousands of
-  # param and optimizer-state leaves, XLA's CPU compile of the demo step took ~6 minutes
-  # instead of seconds (benchmarks/train_step.py reports the compile time).
+  # One conditional instead of a jnp.where per leaf: with a where on each param, statistic and
+  # optimizer-state leaf, XLA's CPU compile of the demo step took ~5 minutes instead of ~80 s.
   return jax.lax.cond(ok, lambda: new, lambda: old)
 
 

@@ -137,6 +137,12 @@ def get_config() -> ml_collections.ConfigDict:
       # first and the result inverted for sources after the target, so one forward motion has
       # one sign (what a pose head trained from random weights can learn first).
       'pose_input_order': 'reference',
+      # Where T_f comes from. 'network': the pose network (the method). 'ground_truth': the
+      # batch's GT relative poses (synthetic and StereoMIS training frames), an oracle ablation
+      # that bounds what the depth module learns; GT translation (mm) is multiplied by
+      # ground_truth_translation_scale to sit inside the depth net's [min_depth, max_depth].
+      'pose_source': 'network',
+      'ground_truth_translation_scale': 1.0,
   })
 
   # ---------------------------------------------------------------- optimisation

@@ -33,6 +33,12 @@ def get_config():
   pose.enc_width, pose.enc_depth, pose.enc_heads = 96, 4, 3
   pose.dec_width, pose.dec_depth, pose.dec_heads = 64, 2, 2
   pose.head_width = 64
+  # A random-init Reloc3rX head at the reference's 0.001 predicts ~5e-4 of motion and cannot grow
+  # to the synthetic camera's in 160 steps; 0.03 starts it at about the right translation and
+  # rotation for depths inside [min_depth, max_depth]. Monodepth2's input order lets one forward
+  # motion have one sign (README, "The embedded demo").
+  pose.head_output_scale = 0.03
+  config.loss.pose_input_order = 'temporal'
   pose.adapter_encoder.ranks = (8, 8, 4, 4)
   pose.adapter_decoder.ranks = (4, 4)
 

@@ -165,6 +165,18 @@ def _later_sources(loss_cfg, frame_ids: Sequence[int], num_sources: int) -> np.n
   return np.asarray(frame_ids[1:]) > 0
 
 
+def _ground_truth_poses(batch: dict, num_sources: int, translation_scale: float) -> jnp.ndarray:
+  """T_f [n, B, 4, 4] from the batch's ``pose_gt`` [B, 1 + n, 4, 4] (frame 0 first; row f maps
+  frame-0 camera points into frame f, the pose network's convention), translation scaled."""
+  if 'pose_gt' not in batch:
+    raise ValueError("loss.pose_source='ground_truth' needs GT poses of the training frames "
+                     "(batch['pose_gt']): only the synthetic and StereoMIS datasets have them")
+  poses = jnp.asarray(batch['pose_gt'])
+  chex.assert_shape(poses, (None, 1 + num_sources, 4, 4))
+  poses = jnp.moveaxis(poses[:, 1:], 1, 0)
+  return poses.at[..., :3, 3].multiply(translation_scale)
+
+
 def _grouped_reprojection(preds: jnp.ndarray, targets: jnp.ndarray, mask: jnp.ndarray,
                           loss_cfg) -> jnp.ndarray:
   """reprojection_loss of every (scale, source) pair of [S, n, B, H, W, C] stacks, [S, n]."""
@@ -234,6 +246,8 @@ def main_phase_loss(params: Params, batch_stats: Params, batch: dict, rng: jax.A
   ``loss_cfg.pose_input_order = 'temporal'`` is Monodepth2's convention instead: the earlier
   frame is always view 1, T_f = pose(f, 0) for f < 0 and pose(0, f)⁻¹ for f > 0, so that one
   forward motion has one sign (``frame_ids``: the batch's frame order, config.data.frame_ids).
+  ``loss_cfg.pose_source = 'ground_truth'`` takes T_f from ``batch['pose_gt']`` instead of the
+  network (an oracle ablation; the pose network then gets no gradient).
   """
   frames, frames_aug = _frames(batch)
   K, K_inv = jnp.asarray(batch['K']), jnp.asarray(batch['K_inv'])
@@ -248,15 +262,21 @@ def main_phase_loss(params: Params, batch_stats: Params, batch: dict, rng: jax.A
   sources, sources_aug = _sources(frames), _sources(frames_aug)
   n, batch_size = sources.shape[:2]
   view1, view2 = sources_aug, jnp.broadcast_to(frames_aug[:, 0], sources_aug.shape)
-  later = _later_sources(loss_cfg, frame_ids, n)
-  if later.any():
-    swap = later[:, None, None, None, None]
-    view1, view2 = jnp.where(swap, view2, view1), jnp.where(swap, view1, view2)
-  poses = model.apply(variables, _merge(view1), _merge(view2), train=True,
-                      method=EndoFASt3r.relative_pose, rngs={'dropout': pose_rng})
-  poses = poses.reshape(n, batch_size, 4, 4)
-  if later.any():
-    poses = jnp.where(later[:, None, None, None], geometry.invert_pose(poses), poses)
+  pose_source = loss_cfg.get('pose_source', 'network')
+  if pose_source == 'ground_truth':
+    poses = _ground_truth_poses(batch, n, loss_cfg.ground_truth_translation_scale)
+  elif pose_source == 'network':
+    later = _later_sources(loss_cfg, frame_ids, n)
+    if later.any():
+      swap = later[:, None, None, None, None]
+      view1, view2 = jnp.where(swap, view2, view1), jnp.where(swap, view1, view2)
+    poses = model.apply(variables, _merge(view1), _merge(view2), train=True,
+                        method=EndoFASt3r.relative_pose, rngs={'dropout': pose_rng})
+    poses = poses.reshape(n, batch_size, 4, 4)
+    if later.any():
+      poses = jnp.where(later[:, None, None, None], geometry.invert_pose(poses), poses)
+  else:
+    raise ValueError(f"loss.pose_source must be 'network' or 'ground_truth', got {pose_source!r}")
   corr, new_stats = _correspondence(model, params, batch_stats, frames, frames_aug, num_scales,
                                     train_flow=False, train_appearance=True, loss_cfg=loss_cfg)
   colors = image_pyramid(frames[:, 0], num_scales)

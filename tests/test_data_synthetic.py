@@ -1,10 +1,14 @@
 """The synthetic set: determinism, layout, and geometric consistency of frames, depth and poses."""
 
+import json
+
 import cv2
+import ml_collections
 import numpy as np
 import pytest
 
 from endofast3r_jax.data import scared, splits, synthetic
+from endofast3r_jax.data.errors import DataError
 
 
 @pytest.fixture(scope='module')
@@ -34,7 +38,8 @@ def test_layout_splits_and_gt_files(root):
   assert gt.shape == (4, 256, 320) and gt.dtype == np.float32
   np.testing.assert_array_equal(gt[1], synthetic.read_depth(root, roles['test'][1]))
   valid = gt[gt > 0]
-  assert (gt > 0).mean() > 0.8 and 5 < valid.min() and valid.max() < synthetic.MAX_DEPTH
+  # Depth < MAX_DEPTH is kept; the uint16 PNG's 1 / DEPTH_SCALE mm steps can round it up to it.
+  assert (gt > 0).mean() > 0.8 and 5 < valid.min() and valid.max() <= synthetic.MAX_DEPTH
   seq = splits.read_split(root / 'splits' / 'test_files_sequence1.txt')
   assert [l.frame for l in seq] == [1, 2, 3, 4, 5] and seq[0].folder == 'dataset3/keyframe1'
   rel = np.load(root / 'splits' / 'gt_poses_sq1.npz')['data']
@@ -81,3 +86,27 @@ def test_command_line_help(capsys):
   assert info.value.code == 0
   out = capsys.readouterr().out
   assert '--sequences' in out and '--frames' in out and '--seed' in out
+
+
+def test_camera_turns_at_scareds_rate():
+  """SCARED's pose-test trajectories turn by a median 0.0032-0.0035 rad per frame."""
+  rng = np.random.default_rng(0)
+  rates = []
+  for _ in range(3):
+    tube = synthetic.random_tube(rng, 400.0)
+    c2w = synthetic.camera_path(rng, tube, 200)
+    rel = np.linalg.inv(c2w[:-1]) @ c2w[1:]
+    cos = (np.trace(rel[:, :3, :3], axis1=1, axis2=2) - 1) / 2
+    rates.append(np.median(np.arccos(np.clip(cos, -1, 1))))
+    assert 0.4 < np.median(np.linalg.norm(rel[:, :3, 3], axis=1)) < 0.8  # mm per frame
+  assert 0.002 < np.median(rates) < 0.008
+
+
+def test_a_set_from_another_generator_version_is_refused(root, tmp_path):
+  meta = json.loads((root / synthetic.METADATA).read_text())
+  (tmp_path / synthetic.METADATA).write_text(json.dumps({**meta, 'version': 1}))
+  config = ml_collections.ConfigDict({'root': str(tmp_path)})
+  with pytest.raises(DataError, match='version 1 of the synthetic generator'):
+    synthetic.ensure(config)
+  config.root = str(root)
+  assert synthetic.ensure(config) == root

@@ -169,6 +169,19 @@ def _plane_scene(h, w):
   return target, source, depth, T, K, K_inv
 
 
+class TrueDepth(nn.Module):
+  """The sigmoid disparity of a fixed depth map [H, W] (min 0.1, max 150) at 4 scales."""
+  depth: np.ndarray
+
+  @nn.compact
+  def __call__(self, x, train: bool = False):
+    scale = self.param('scale', nn.initializers.ones, ())
+    disp = (1 / self.depth - 1 / 150.0) / (1 / 0.1 - 1 / 150.0)
+    d = jnp.asarray(disp, jnp.float32)[None, ..., None] * scale
+    h, w = self.depth.shape
+    return tuple(jax.image.resize(d, (1, h // 2**s, w // 2**s, 1), 'linear') for s in range(4))
+
+
 def test_true_depth_and_pose_beat_a_wrong_pose():
   """Main-phase photometric term with zero flow and appearance nets: the true geometry scores
   far better than the same depth with a wrong translation."""
@@ -177,21 +190,12 @@ def test_true_depth_and_pose_beat_a_wrong_pose():
   frames = np.stack([target, source, source], 0)[None].astype(np.float32)
   batch = {'frames': frames, 'frames_aug': frames, 'K': K[None].astype(np.float32),
            'K_inv': K_inv[None].astype(np.float32)}
-  disp = (1 / depth - 1 / 150.0) / (1 / 0.1 - 1 / 150.0)
-
-  class TrueDepth(nn.Module):
-    @nn.compact
-    def __call__(self, x, train: bool = False):
-      scale = self.param('scale', nn.initializers.ones, ())
-      d = jnp.asarray(disp, jnp.float32)[None, ..., None] * scale
-      return tuple(jax.image.resize(d, (1, h // 2**s, w // 2**s, 1), 'linear') for s in range(4))
-
   config = default.get_config()
   config.data.height, config.data.width = h, w
   scores = {}
   for label, pose in (('true', T), ('wrong', T @ np.diag([1, 1, 1, 1.0]) + np.array(
       [[0, 0, 0, 0.6], [0, 0, 0, -0.4], [0, 0, 0, 0], [0, 0, 0, 0]]))):
-    model = EndoFASt3r(depth=TrueDepth(), pose=TinyPose(tuple(map(tuple, pose))),
+    model = EndoFASt3r(depth=TrueDepth(depth), pose=TinyPose(tuple(map(tuple, pose))),
                        optical_flow=TinyFlow('optical_flow'),
                        appearance_flow=TinyFlow('appearance_flow'))
     variables = init_variables(model, jax.random.PRNGKey(0), config)
@@ -255,3 +259,45 @@ def test_temporal_pose_order_puts_the_earlier_frame_first_and_inverts_later_sour
   with pytest.raises(ValueError, match='pose_input_order'):
     objective.main_phase_loss(params, variables['batch_stats'], batch, jax.random.PRNGKey(0),
                               model=model, loss_cfg=config.loss)
+
+
+def test_ground_truth_pose_source_warps_with_the_batch_poses_and_leaves_the_pose_net_alone():
+  h, w = 96, 128
+  target, source, depth, T, K, K_inv = _plane_scene(h, w)
+  frames = np.stack([target, source, source], 0)[None].astype(np.float32)
+  scale = 0.5  # the batch's GT translation is twice the depth net's units
+  T_batch = T.copy()
+  T_batch[:3, 3] /= scale
+  batch = {'frames': frames, 'frames_aug': frames, 'K': K[None].astype(np.float32),
+           'K_inv': K_inv[None].astype(np.float32),
+           'pose_gt': np.stack([np.eye(4), T_batch, T_batch])[None].astype(np.float32)}
+  config = default.get_config()
+  config.data.height, config.data.width = h, w
+  config.loss.pose_source = 'ground_truth'
+  config.loss.ground_truth_translation_scale = scale
+  wrong = np.eye(4)
+  wrong[:3, 3] = (0.6, -0.4, 0.0)  # what the pose net alone would give
+  model = EndoFASt3r(depth=TrueDepth(depth), pose=TinyPose(tuple(map(tuple, wrong))),
+                     optical_flow=TinyFlow('optical_flow'),
+                     appearance_flow=TinyFlow('appearance_flow'))
+  variables = init_variables(model, jax.random.PRNGKey(0), config)
+  params = dict(variables['params'])
+  params['optical_flow'] = jax.tree_util.tree_map(jnp.zeros_like, params['optical_flow'])
+  params['appearance_flow'] = jax.tree_util.tree_map(jnp.zeros_like, params['appearance_flow'])
+  loss_fn = lambda p: objective.main_phase_loss(
+      p, variables['batch_stats'], batch, jax.random.PRNGKey(0), model=model,
+      loss_cfg=config.loss)
+  (_, aux), grads = jax.jit(jax.value_and_grad(loss_fn, has_aux=True))(params)
+  np.testing.assert_allclose(np.asarray(aux['outputs']['poses'])[0], np.stack([T, T]),
+                             atol=1e-6)
+  warped = np.asarray(aux['outputs']['warped0'])[0]
+  assert np.abs(warped - target)[8:-8, 8:-24].mean() < 5e-3
+  assert all(not np.asarray(g).any() for g in jax.tree_util.tree_leaves(grads['pose']))
+  assert np.asarray(grads['depth']['scale']) != 0
+  del batch['pose_gt']
+  with pytest.raises(ValueError, match='pose_gt'):
+    loss_fn(params)
+  config.loss.pose_source = 'oracle'
+  with pytest.raises(ValueError, match='pose_source'):
+    loss_fn(params)
+

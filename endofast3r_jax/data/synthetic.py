@@ -63,7 +63,7 @@ TEXEL = 0.1  # mm per texel along the tube
 TEXTURE_AROUND = 768  # texels around the tube (the full 2π)
 EVAL_STRIDE = 5  # val/test lines take every 5th frame of their sequences
 METADATA = 'synthetic.json'
-VERSION = 1
+VERSION = 2  # 2: SCARED's per-frame rotation (1 turned ~4x faster)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -242,9 +242,11 @@ def camera_path(rng: np.random.Generator, tube: Tube, frames: int) -> np.ndarray
   tx = (np.array(tube.centre(z + eps)) - np.array(tube.centre(z - eps))) / (2 * eps)
   forward = np.stack([tx[0], tx[1], np.ones_like(z)], -1)
   forward /= np.linalg.norm(forward, axis=-1, keepdims=True)
-  yaw = _smooth(rng, t, np.deg2rad(28), (70, 180))
-  pitch = _smooth(rng, t, np.deg2rad(22), (70, 180))
-  roll = _smooth(rng, t, np.deg2rad(40), (150, 300)) + rng.uniform(0, 2 * np.pi)
+  # Amplitudes for SCARED's angular rate: its pose-test trajectories turn by a median 0.0032 and
+  # 0.0035 rad per frame (gt_poses_sq{1,2}); these give ~0.0045 (version 1 turned 4x faster).
+  yaw = _smooth(rng, t, np.deg2rad(7), (70, 180))
+  pitch = _smooth(rng, t, np.deg2rad(5.5), (70, 180))
+  roll = _smooth(rng, t, np.deg2rad(10), (150, 300)) + rng.uniform(0, 2 * np.pi)
   x_axis = np.cross(np.array([0.0, 1.0, 0.0]), forward)
   x_axis /= np.linalg.norm(x_axis, axis=-1, keepdims=True)
   y_axis = np.cross(forward, x_axis)
@@ -478,11 +480,22 @@ def is_generated(root: str | os.PathLike[str]) -> bool:
 
 
 def ensure(data_cfg) -> pathlib.Path:
-  """Generates ``data_cfg.synthetic`` into ``data_cfg.root`` unless it already holds a set."""
+  """Generates ``data_cfg.synthetic`` into ``data_cfg.root`` unless it already holds a set;
+  a set from another version of the generator is an error (its motion differs)."""
   root = pathlib.Path(data_cfg.root)
   if not is_generated(root):
     s = data_cfg.synthetic
     generate(root, s.sequences, s.frames, s.seed, data_cfg.height, data_cfg.width)
+    return root
+  path = root / METADATA
+  try:
+    version = json.loads(path.read_text()).get('version')
+  except (OSError, ValueError, AttributeError) as e:
+    raise DataError(f'{path}: cannot read the synthetic set\'s metadata: {e}') from e
+  if version != VERSION:
+    raise DataError(f'{path}: written by version {version} of the synthetic generator; this '
+                    f'code reads version {VERSION}. Delete {root} and regenerate it: '
+                    f'python -m endofast3r_jax.data.synthetic --out {root}')
   return root
 
 

@@ -165,6 +165,23 @@ def _later_sources(loss_cfg, frame_ids: Sequence[int], num_sources: int) -> np.n
   return np.asarray(frame_ids[1:]) > 0
 
 
+def _network_poses(model: EndoFASt3r, variables: dict, sources_aug: jnp.ndarray,
+                   target_aug: jnp.ndarray, rng: jax.Array, later: np.ndarray) -> jnp.ndarray:
+  """T_f [n, B, 4, 4] = pose(view1 = f, view2 = 0), or pose(0, f)⁻¹ for the ``later`` sources,
+  all sources in one call."""
+  n, batch_size = sources_aug.shape[:2]
+  view1, view2 = sources_aug, jnp.broadcast_to(target_aug, sources_aug.shape)
+  if later.any():
+    swap = later[:, None, None, None, None]
+    view1, view2 = jnp.where(swap, view2, view1), jnp.where(swap, view1, view2)
+  poses = model.apply(variables, _merge(view1), _merge(view2), train=True,
+                      method=EndoFASt3r.relative_pose, rngs={'dropout': rng})
+  poses = poses.reshape(n, batch_size, 4, 4)
+  if later.any():
+    poses = jnp.where(later[:, None, None, None], geometry.invert_pose(poses), poses)
+  return poses
+
+
 def _ground_truth_poses(batch: dict, num_sources: int, translation_scale: float) -> jnp.ndarray:
   """T_f [n, B, 4, 4] from the batch's ``pose_gt`` [B, 1 + n, 4, 4] (frame 0 first; row f maps
   frame-0 camera points into frame f, the pose network's convention), translation scaled."""
@@ -261,20 +278,12 @@ def main_phase_loss(params: Params, batch_stats: Params, batch: dict, rng: jax.A
   num_scales = _check_scales(loss_cfg, len(disps))
   sources, sources_aug = _sources(frames), _sources(frames_aug)
   n, batch_size = sources.shape[:2]
-  view1, view2 = sources_aug, jnp.broadcast_to(frames_aug[:, 0], sources_aug.shape)
   pose_source = loss_cfg.get('pose_source', 'network')
   if pose_source == 'ground_truth':
     poses = _ground_truth_poses(batch, n, loss_cfg.ground_truth_translation_scale)
   elif pose_source == 'network':
-    later = _later_sources(loss_cfg, frame_ids, n)
-    if later.any():
-      swap = later[:, None, None, None, None]
-      view1, view2 = jnp.where(swap, view2, view1), jnp.where(swap, view1, view2)
-    poses = model.apply(variables, _merge(view1), _merge(view2), train=True,
-                        method=EndoFASt3r.relative_pose, rngs={'dropout': pose_rng})
-    poses = poses.reshape(n, batch_size, 4, 4)
-    if later.any():
-      poses = jnp.where(later[:, None, None, None], geometry.invert_pose(poses), poses)
+    poses = _network_poses(model, variables, sources_aug, frames_aug[:, 0], pose_rng,
+                           _later_sources(loss_cfg, frame_ids, n))
   else:
     raise ValueError(f"loss.pose_source must be 'network' or 'ground_truth', got {pose_source!r}")
   corr, new_stats = _correspondence(model, params, batch_stats, frames, frames_aug, num_scales,

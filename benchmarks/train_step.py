@@ -23,6 +23,13 @@ import sys
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+# XLA's CPU scheduler optimises for concurrency by default and runs rematerialised forward passes
+# early, next to the originals, so every activation stays alive and --remat saves nothing (full
+# step: 132.7 GiB of temporaries either way). The memory-minimising order makes --remat work on
+# CPU. The flag touches only the CPU backend; it must be set before JAX starts.
+CPU_SCHEDULER_FLAG = '--xla_cpu_enable_concurrency_optimized_scheduler=false'
+if 'xla_cpu_enable_concurrency_optimized_scheduler' not in os.environ.get('XLA_FLAGS', ''):
+  os.environ['XLA_FLAGS'] = f"{os.environ.get('XLA_FLAGS', '')} {CPU_SCHEDULER_FLAG}".strip()
 
 import jax  # pylint: disable=g-import-not-at-top,wrong-import-position
 import jax.numpy as jnp  # pylint: disable=wrong-import-position
@@ -96,6 +103,7 @@ def main() -> None:
   parser.add_argument('--remat', action='store_true', help='rematerialise frozen blocks')
   args = parser.parse_args()
   print('command:', ' '.join([os.path.basename(sys.executable)] + sys.argv))
+  print('XLA_FLAGS:', os.environ['XLA_FLAGS'])
 
   config = scared.get_config()
   config.optim.batch_size = args.batch

@@ -190,8 +190,7 @@ def _ground_truth_poses(batch: dict, num_sources: int, translation_scale: float)
                      "(batch['pose_gt']): only the synthetic and StereoMIS datasets have them")
   poses = jnp.asarray(batch['pose_gt'])
   chex.assert_shape(poses, (None, 1 + num_sources, 4, 4))
-  poses = jnp.moveaxis(poses[:, 1:], 1, 0)
-  return poses.at[..., :3, 3].multiply(translation_scale)
+  return _sources(poses).at[..., :3, 3].multiply(translation_scale)
 
 
 def _grouped_reprojection(preds: jnp.ndarray, targets: jnp.ndarray, mask: jnp.ndarray,
@@ -278,7 +277,7 @@ def main_phase_loss(params: Params, batch_stats: Params, batch: dict, rng: jax.A
   num_scales = _check_scales(loss_cfg, len(disps))
   sources, sources_aug = _sources(frames), _sources(frames_aug)
   n, batch_size = sources.shape[:2]
-  pose_source = loss_cfg.get('pose_source', 'network')
+  pose_source = loss_cfg.pose_source
   if pose_source == 'ground_truth':
     poses = _ground_truth_poses(batch, n, loss_cfg.ground_truth_translation_scale)
   elif pose_source == 'network':

@@ -74,7 +74,7 @@ def build_dataset(data_cfg, split_file: str | pathlib.Path, frame_ids: Sequence[
 
 def _train_dataset(config):
   # The oracle-pose ablation (loss.pose_source) needs the GT of the training frames.
-  with_gt = (config.get('loss') or {}).get('pose_source', 'network') == 'ground_truth'
+  with_gt = config.loss.pose_source == 'ground_truth'
   return build_dataset(config.data, config.data.train_split, config.data.frame_ids,
                        with_gt=with_gt)
 

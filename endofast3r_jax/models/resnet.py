@@ -51,10 +51,10 @@ class BatchNorm(nn.Module):
       var = jnp.square(x32 - mean).mean(axis=axes, keepdims=True)
       if not self.is_initializing():
         count = x32[0].size // features
+        call_means = mean.reshape(calls, features)
         unbiased = var.reshape(calls, features) * (count / max(count - 1, 1))
         for call in range(calls):
-          ra_mean.value = (self.momentum * ra_mean.value
-                           + (1 - self.momentum) * mean.reshape(calls, features)[call])
+          ra_mean.value = self.momentum * ra_mean.value + (1 - self.momentum) * call_means[call]
           ra_var.value = self.momentum * ra_var.value + (1 - self.momentum) * unbiased[call]
     else:
       mean, var = ra_mean.value, ra_var.value
@@ -115,6 +115,7 @@ class ResNetEncoder(nn.Module):
       width = channels[stage + 1]
       for j in range(blocks):
         stride = 2 if (stage > 0 and j == 0) else 1
-        y = BasicBlock(width, stride, dtype=self.dtype, name=f'layer{stage + 1}_{j}')(y, train, calls)
+        block = BasicBlock(width, stride, dtype=self.dtype, name=f'layer{stage + 1}_{j}')
+        y = block(y, train, calls)
       features.append(y)
     return tuple(features)

@@ -1,6 +1,7 @@
 r"""Train-step cost at the paper's full configuration, on whatever device is present.
 
-    python benchmarks/train_step.py [--steps 3] [--batch 4] [--bf16] [--remat] [--compile-only]
+    python benchmarks/train_step.py [--steps 3] [--batch 4] [--bf16] [--remat] [--fence]
+                                    [--compile-only]
 
 Batch 4 of 256x320 frames (F = 3), Depth Anything V2 Small + DoMoRA, Reloc3r-512 (ViT-L
 encoder, ViT-B decoder at 400x512) + DoMoRA with the Reloc3rX head, the AF-SfMLearner flow
@@ -101,6 +102,9 @@ def main() -> None:
   parser.add_argument('--matmul', type=int, default=4096, help='peak matmul size (4096)')
   parser.add_argument('--bf16', action='store_true', help='bfloat16 frozen-backbone compute')
   parser.add_argument('--remat', action='store_true', help='rematerialise frozen blocks')
+  parser.add_argument('--fence', action='store_true',
+                      help='precision.gradient_fence: finish each block\'s adapter gradients '
+                           'before the block below starts its backward')
   args = parser.parse_args()
   print('command:', ' '.join([os.path.basename(sys.executable)] + sys.argv))
   print('XLA_FLAGS:', os.environ['XLA_FLAGS'])
@@ -109,6 +113,7 @@ def main() -> None:
   config.optim.batch_size = args.batch
   config.precision.backbone_dtype = 'bfloat16' if args.bf16 else 'float32'
   config.precision.remat = args.remat
+  config.precision.gradient_fence = args.fence
   from endofast3r_jax import objective  # pylint: disable=g-import-not-at-top
   from endofast3r_jax.models import endofast3r  # pylint: disable=g-import-not-at-top
   model = endofast3r.build_model(config)
@@ -143,7 +148,8 @@ def main() -> None:
   result = {
       'device': f'{jax.device_count()} x {jax.devices()[0].device_kind}',
       'batch': args.batch, 'backbone_dtype': config.precision.backbone_dtype,
-      'remat': config.precision.remat, 'compile_s': round(compile_s, 1),
+      'remat': config.precision.remat, 'gradient_fence': config.precision.gradient_fence,
+      'compile_s': round(compile_s, 1),
       'xla_buffers_gib': buffer_sizes_gib(compiled), 'flops_per_step': flops,
   }
   print('compiled:', json.dumps(result), flush=True)

@@ -161,6 +161,9 @@ def get_config() -> ml_collections.ConfigDict:
   c.precision = ml_collections.ConfigDict({
       'backbone_dtype': 'float32',  # float32 | bfloat16 (frozen backbones' compute)
       'remat': False,  # rematerialise the frozen transformer blocks
+      # Make each block's backward finish its adapter gradients before the block below starts
+      # (adapters.gradient_fence): XLA otherwise defers them to the end of the backward pass.
+      'gradient_fence': False,
   })
 
   # ---------------------------------------------------------------- checkpoints

@@ -76,6 +76,7 @@ class AdapterSpec:
   mora_dropout: float = 0.01
   dora_detach_norm: bool = False
   lora_alpha: float | None = None
+  gradient_fence: bool = False  # see gradient_fence(); precision.gradient_fence
 
   def __post_init__(self):
     if self.kind not in KINDS or self.kind == 'none':
@@ -132,11 +133,13 @@ def mora_rank_for(rule: str, rank: int, in_features: int, out_features: int,
 
 
 def block_specs(adapter_cfg: Mapping[str, Any], in_features: int, out_features: int, *,
-                num_blocks: int | None = None) -> tuple[AdapterSpec | None, ...]:
+                num_blocks: int | None = None,
+                gradient_fence: bool = False) -> tuple[AdapterSpec | None, ...]:
   """One AdapterSpec (or None) per block from an ``adapter_config`` (configs/default.py).
 
   ``in_features``/``out_features`` are those of the adapted projection (the 'budget' rule needs
   them). With ``num_blocks`` the rank list must have exactly that many entries.
+  ``gradient_fence`` (``config.precision.gradient_fence``) is set on every spec.
   """
   kind = adapter_cfg['kind']
   ranks = tuple(int(r) for r in adapter_cfg['ranks'])
@@ -156,7 +159,7 @@ def block_specs(adapter_cfg: Mapping[str, Any], in_features: int, out_features: 
         kind=kind, rank=rank, mora_rank=mora_rank, mora_type=mora_type,
         mora_dropout=float(adapter_cfg.get('mora_dropout', 0.01)),
         dora_detach_norm=bool(adapter_cfg.get('dora_detach_norm', False)),
-        lora_alpha=adapter_cfg.get('lora_alpha', None)))
+        lora_alpha=adapter_cfg.get('lora_alpha', None), gradient_fence=gradient_fence))
   return tuple(specs)
 
 
@@ -246,6 +249,40 @@ def dora_weight(kernel: jnp.ndarray, lora_a: jnp.ndarray, lora_b: jnp.ndarray,
   return direction * (magnitude / norm)
 
 
+# ----------------------------------------------------------------------------- the fence
+
+
+@jax.custom_vjp
+def gradient_fence(x: jnp.ndarray, params: Any) -> tuple[jnp.ndarray, Any]:
+  """Identity whose backward makes d(loss)/dx data-depend on the finished d(loss)/d(params).
+
+  A layer's weight gradients (xᵀ·dy, the DoRA and MoRA chains) feed only the optimizer, so XLA's
+  memory scheduler is free to run them last, after the whole backward pass, and on XLA:CPU it
+  does: every block's activation-sized dy and x then stay alive together. Routing x's cotangent
+  through the parameter gradients forces each block to finish them before the block below
+  starts (the full train step with ``precision.remat``: 18.0 → 8.3 GiB of temporaries).
+  ``optimization_barrier`` alone does not do this: XLA removes barriers before it schedules.
+  """
+  return x, params
+
+
+def _gradient_fence_fwd(x, params):
+  return (x, params), None
+
+
+def _gradient_fence_bwd(_, cotangents):
+  dx, dparams = cotangents
+  # The barrier keeps XLA from fusing the sum below into the gradients' own reductions (it
+  # would turn sum(Σ_tokens dy) into one reduction of dy and leave Σ_tokens dy for later);
+  # 0 * total is not folded (NaN semantics), so the dependency reaches the scheduler.
+  dparams = jax.lax.optimization_barrier(dparams)
+  total = sum(jnp.sum(leaf) for leaf in jax.tree.leaves(dparams))
+  return dx + (0.0 * total).astype(dx.dtype), dparams
+
+
+gradient_fence.defvjp(_gradient_fence_fwd, _gradient_fence_bwd)
+
+
 # ----------------------------------------------------------------------------- the layer
 
 
@@ -296,6 +333,8 @@ class AdaptedDense(nn.Module):
 
     ad = _AdapterParams(spec, d_in, self.features, name=ADAPTER)()
     xc = x.astype(dtype)
+    if train and spec.gradient_fence:
+      xc, ad = gradient_fence(xc, ad)
     if spec.has_dora:
       weight = dora_weight(kernel, ad['lora_a'], ad['lora_b'], ad['magnitude_delta'],
                            spec.lora_scale, spec.dora_detach_norm)

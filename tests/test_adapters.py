@@ -221,6 +221,43 @@ def test_mora_dropout_only_in_training_and_only_on_its_branch():
   np.testing.assert_array_equal(train(no_mora), evaluate(no_mora))
 
 
+def test_gradient_fence_is_an_identity_whose_input_cotangent_waits_for_the_params():
+  x = jax.random.normal(jax.random.PRNGKey(0), (4, 8))
+  params = {'a': jnp.ones((3,)), 'b': jnp.ones((2, 2))}
+  out, vjp = jax.vjp(A.gradient_fence, x, params)
+  np.testing.assert_array_equal(out[0], x)
+  dx = jax.random.normal(jax.random.PRNGKey(1), x.shape)
+  dparams = {'a': jnp.arange(3.0), 'b': -jnp.ones((2, 2))}
+  got_dx, got_dparams = jax.jit(vjp)((dx, dparams))
+  np.testing.assert_array_equal(got_dx, dx)
+  np.testing.assert_array_equal(got_dparams['a'], dparams['a'])
+  np.testing.assert_array_equal(got_dparams['b'], dparams['b'])
+  # The data dependence is real: a non-finite parameter gradient reaches x's cotangent.
+  got_dx, _ = jax.jit(vjp)((dx, {**dparams, 'a': jnp.array([0.0, jnp.inf, 0.0])}))
+  assert not np.isfinite(np.asarray(got_dx)).any()
+
+
+@pytest.mark.parametrize('kind', ('lora', 'domora'))
+def test_fenced_adapter_gives_the_same_values_and_gradients(kind):
+  x = jax.random.normal(jax.random.PRNGKey(0), (2, 6, 32))
+  plain = A.AdaptedDense(48, _spec(kind, rank=4, mora_rank=8))
+  fenced = A.AdaptedDense(48, _spec(kind, rank=4, mora_rank=8, gradient_fence=True))
+  params = _randomize(_init(plain, x), 2, 0.3)
+  rngs = {'dropout': jax.random.PRNGKey(3)}
+
+  def value_and_grads(layer):
+    def loss(p, x):
+      return jnp.sum(jnp.sin(layer.apply({'params': p}, x, train=True, rngs=rngs)))
+    return jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))(params, x)
+
+  (v_plain, (gp_plain, gx_plain)), (v_fenced, (gp_fenced, gx_fenced)) = (
+      value_and_grads(plain), value_and_grads(fenced))
+  np.testing.assert_allclose(v_fenced, v_plain, rtol=1e-6)
+  np.testing.assert_allclose(gx_fenced, gx_plain, rtol=1e-5, atol=1e-6)
+  for name, g in gp_plain['adapter'].items():
+    np.testing.assert_allclose(gp_fenced['adapter'][name], g, rtol=1e-5, atol=1e-6)
+
+
 def test_bfloat16_compute_keeps_float32_params():
   x = jnp.ones((2, 32))
   layer = A.AdaptedDense(16, _spec('domora', rank=4, mora_rank=8), dtype=jnp.bfloat16)

@@ -11,6 +11,7 @@ from configs.default import DEPTH_RANKS, POSE_DECODER_RANKS, POSE_ENCODER_RANKS
 from configs.ablations import domora, dora, mora, vector_lora
 from endofast3r_jax import adapters
 from endofast3r_jax.models.depth_anything import depth_model_from_config
+from endofast3r_jax.models.endofast3r import build_model
 from endofast3r_jax.models.reloc3r import pose_model_from_config
 from endofast3r_jax.training import partition
 from endofast3r_jax.training.summary import parameter_summary
@@ -101,3 +102,13 @@ def test_merged_depth_model_equals_adapted_one():
   y_merged = jax.jit(plain.apply)({'params': merged}, x)
   for a, b in zip(y, y_merged):
     np.testing.assert_allclose(a, b, atol=1e-5)
+
+
+@pytest.mark.parametrize('fence', (False, True))
+def test_precision_gradient_fence_reaches_every_adapter(fence):
+  config = scared.get_config()
+  config.precision.gradient_fence = fence
+  model = build_model(config)
+  specs = model.depth.adapters + model.pose.enc_adapters + model.pose.dec_adapters
+  assert len(specs) == 12 + 24 + 12
+  assert all(spec.gradient_fence is fence for spec in specs)

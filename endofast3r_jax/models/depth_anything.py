@@ -105,10 +105,12 @@ def build_depth_anything(variant: str = 'vits', head: str = 'relative',
 
 
 def depth_model_from_config(depth_cfg: ml_collections.ConfigDict, dtype: jnp.dtype = jnp.float32,
-                            remat: bool = False) -> DepthAnythingV2:
+                            remat: bool = False,
+                            gradient_fence: bool = False) -> DepthAnythingV2:
   """The depth network described by ``config.model.depth`` (adapters on query and value)."""
   width = depth_cfg.width or VARIANTS[depth_cfg.variant].width
-  specs = tuple(adapters.block_specs(depth_cfg.adapter, width, width))
+  specs = tuple(adapters.block_specs(depth_cfg.adapter, width, width,
+                                     gradient_fence=gradient_fence))
   blocks = depth_cfg.depth or VARIANTS[depth_cfg.variant].depth
   if all(s is None for s in specs):
     specs = ()

@@ -88,12 +88,13 @@ class EndoFASt3r(nn.Module):
 def build_model(config: ml_collections.ConfigDict) -> EndoFASt3r:
   """The full model of a run config (``config.model``, ``config.precision``)."""
   dtype = jnp.dtype(config.precision.backbone_dtype)
-  remat = bool(config.precision.remat)
+  memory = {'remat': bool(config.precision.remat),
+            'gradient_fence': bool(config.precision.get('gradient_fence', False))}
   pose_cfg = config.model.pose
   width = int(pose_cfg.image_width)
   return EndoFASt3r(
-      depth=depth_anything.depth_model_from_config(config.model.depth, dtype=dtype, remat=remat),
-      pose=reloc3r.pose_model_from_config(pose_cfg, dtype=dtype, remat=remat),
+      depth=depth_anything.depth_model_from_config(config.model.depth, dtype=dtype, **memory),
+      pose=reloc3r.pose_model_from_config(pose_cfg, dtype=dtype, **memory),
       optical_flow=flow_net_from_config(config.model.flow, 'optical_flow'),
       appearance_flow=flow_net_from_config(config.model.flow, 'appearance_flow'),
       pose_preprocess=functools.partial(reloc3r.preprocess_for_reloc3r, target_width=width),

@@ -232,7 +232,7 @@ class Reloc3r(nn.Module):
 
 
 def pose_model_from_config(pose_cfg: Any, dtype: jnp.dtype = jnp.float32,
-                           remat: bool = False) -> Reloc3r:
+                           remat: bool = False, gradient_fence: bool = False) -> Reloc3r:
   """Build :class:`Reloc3r` from ``config.model.pose`` (adapters via ``adapters.block_specs``)."""
   enc_width, dec_width = pose_cfg.enc_width, pose_cfg.dec_width
   if pose_cfg.head not in HEADS:
@@ -243,9 +243,11 @@ def pose_model_from_config(pose_cfg: Any, dtype: jnp.dtype = jnp.float32,
       mlp_ratio=pose_cfg.mlp_ratio, head=pose_cfg.head, head_width=pose_cfg.head_width,
       head_output_scale=float(pose_cfg.head_output_scale),
       enc_adapters=adapters.block_specs(pose_cfg.adapter_encoder, enc_width, 3 * enc_width,
-                                        num_blocks=pose_cfg.enc_depth),
+                                        num_blocks=pose_cfg.enc_depth,
+                                        gradient_fence=gradient_fence),
       dec_adapters=adapters.block_specs(pose_cfg.adapter_decoder, dec_width, 3 * dec_width,
-                                        num_blocks=pose_cfg.dec_depth),
+                                        num_blocks=pose_cfg.dec_depth,
+                                        gradient_fence=gradient_fence),
       remat=remat, dtype=dtype)
 
 

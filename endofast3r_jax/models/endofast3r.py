@@ -89,7 +89,7 @@ def build_model(config: ml_collections.ConfigDict) -> EndoFASt3r:
   """The full model of a run config (``config.model``, ``config.precision``)."""
   dtype = jnp.dtype(config.precision.backbone_dtype)
   memory = {'remat': bool(config.precision.remat),
-            'gradient_fence': bool(config.precision.get('gradient_fence', False))}
+            'gradient_fence': bool(config.precision.gradient_fence)}
   pose_cfg = config.model.pose
   width = int(pose_cfg.image_width)
   return EndoFASt3r(

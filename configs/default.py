@@ -60,9 +60,11 @@ def get_config() -> ml_collections.ConfigDict:
       'saturation': (0.8, 1.2),
       'hue': (-0.1, 0.1),
   })
-  # Used when dataset == 'synthetic' and the root holds no data yet.
+  # Used when dataset == 'synthetic' and the root holds no data yet, rendered at data.height x
+  # data.width (docs/data.md). domain: endoscope (tissue, SCARED K) | foundation (generic
+  # textures, varied field of view; e.g. 12 sequences x 80 frames).
   c.data.synthetic = ml_collections.ConfigDict({
-      'sequences': 3, 'frames': 200, 'seed': 0,
+      'domain': 'endoscope', 'sequences': 8, 'frames': 150, 'seed': 0,
   })
 
   # ---------------------------------------------------------------- model

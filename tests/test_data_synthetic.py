@@ -9,6 +9,7 @@ import pytest
 
 from endofast3r_jax.data import scared, splits, synthetic
 from endofast3r_jax.data.errors import DataError
+from endofast3r_jax.evaluation import depth_metrics
 
 
 @pytest.fixture(scope='module')
@@ -85,28 +86,153 @@ def test_command_line_help(capsys):
     synthetic.main(['--help'])
   assert info.value.code == 0
   out = capsys.readouterr().out
-  assert '--sequences' in out and '--frames' in out and '--seed' in out
+  for flag in ('--sequences', '--frames', '--seed', '--domain', '--height', '--width'):
+    assert flag in out
 
 
-def test_camera_turns_at_scareds_rate():
-  """SCARED's pose-test trajectories turn by a median 0.0032-0.0035 rad per frame."""
+def _rotation_rates(c2w: np.ndarray) -> np.ndarray:
+  rel = np.linalg.inv(c2w[:-1]) @ c2w[1:]
+  cos = (np.trace(rel[:, :3, :3], axis1=1, axis2=2) - 1) / 2
+  return np.arccos(np.clip(cos, -1, 1))
+
+
+def _paths(domain: str, count: int = 6, frames: int = 150):
+  """(tube, cam_to_world) of ``count`` random sequences of ``domain``."""
   rng = np.random.default_rng(0)
+  for _ in range(count):
+    tube = synthetic.random_tube(rng, frames + 20.0, synthetic.DOMAINS[domain])
+    yield tube, synthetic.camera_path(rng, tube, frames)
+
+
+@pytest.mark.parametrize('domain', sorted(synthetic.DOMAINS))
+def test_camera_turns_at_a_learnable_rate(domain):
+  """SCARED's pose-test trajectories turn by a median 0.0032-0.0035 rad per frame; large view
+  angles must come from slow drifts and bends, not fast turns."""
   rates = []
-  for _ in range(3):
-    tube = synthetic.random_tube(rng, 400.0)
-    c2w = synthetic.camera_path(rng, tube, 200)
-    rel = np.linalg.inv(c2w[:-1]) @ c2w[1:]
-    cos = (np.trace(rel[:, :3, :3], axis1=1, axis2=2) - 1) / 2
-    rates.append(np.median(np.arccos(np.clip(cos, -1, 1))))
-    assert 0.4 < np.median(np.linalg.norm(rel[:, :3, 3], axis=1)) < 0.8  # mm per frame
-  assert 0.002 < np.median(rates) < 0.008
+  for _, c2w in _paths(domain):
+    rates.append(np.median(_rotation_rates(c2w)))
+    steps = np.linalg.norm(np.diff(c2w[:, :3, 3], axis=0), axis=1)
+    assert 0.4 < np.median(steps) < 0.9  # mm per frame: forward 0.45-0.75 plus sway
+    assert 0.4 < np.median(np.diff(c2w[:, 2, 3])) < 0.8  # forward, down the tube
+  assert 0.002 < np.median(rates) < 0.008 and max(rates) < 0.012, rates
 
 
-def test_a_set_from_another_generator_version_is_refused(root, tmp_path):
+def test_camera_goes_off_axis_and_towards_the_wall_but_stays_inside():
+  off_axis, view_angles = [], []
+  for tube, c2w in _paths('endoscope'):
+    z = c2w[:, 2, 3]
+    cx, cy = tube.centre(z)
+    off_axis.append(np.max(np.hypot(c2w[:, 0, 3] - cx, c2w[:, 1, 3] - cy) / tube.mean_radius(z)))
+    # The wall stays a few mm from the lens.
+    assert tube.signed(c2w[:, :3, 3].astype(np.float32)).max() < -1.5
+    eps = 1e-3
+    tangent = np.stack([*(np.array(tube.centre(z + eps)) - np.array(tube.centre(z - eps)))
+                        / (2 * eps), np.ones_like(z)], -1)
+    tangent /= np.linalg.norm(tangent, axis=-1, keepdims=True)
+    view_angles.append(np.degrees(np.arccos((c2w[:, :3, 2] * tangent).sum(-1))))
+  assert max(off_axis) > 0.45 and np.median(off_axis) > 0.3, off_axis
+  # The horizontal half field of view is 31 degrees: at larger angles the lumen leaves the view.
+  angles = np.concatenate(view_angles)
+  assert np.percentile(angles, 90) > 25 and angles.max() > 31 and np.median(angles) > 8
+  # Within a sequence the view angle changes (stretches towards the wall, not a fixed tilt).
+  assert np.median([a.max() - a.min() for a in view_angles]) > 10
+
+
+def test_radius_folds_and_bends_change_along_and_between_tubes():
+  rng = np.random.default_rng(0)
+  tubes = [synthetic.random_tube(rng, 200.0) for _ in range(6)]
+  z = np.linspace(0, 200, 401)
+  radius = np.stack([t.mean_radius(z) for t in tubes])
+  folds = np.stack([t.fold_depth(z) for t in tubes])
+  along = radius.max(1) / radius.min(1)
+  assert np.median(along) > 1.08  # the radius changes along a tube
+  assert np.ptp(radius.mean(1)) / radius.mean() > 0.2  # and between tubes
+  assert np.median(folds.max(1) / folds.min(1)) > 1.5 and np.ptp(folds.mean(1)) > 0.1
+  # Bends: the centre line's direction turns by several degrees over 100 mm.
+  turn = []
+  for t in tubes:
+    cx, cy = t.centre(z)
+    slope = np.stack([np.gradient(cx, z), np.gradient(cy, z)], -1)
+    turn.append(np.degrees(np.arctan(np.linalg.norm(slope[200:] - slope[:-200], axis=1))).max())
+  assert np.median(turn) > 8, turn
+
+
+def test_lighting_and_field_of_view_vary_by_domain(tmp_path):
+  meta = {d: synthetic.generate(tmp_path / d, sequences=2, frames=3, seed=5, height=32, width=40,
+                                workers=1, domain=d) for d in synthetic.DOMAINS}
+  for domain, m in meta.items():
+    assert m['domain'] == domain and m['version'] == synthetic.VERSION
+    powers = [s['light_power'] for s in m['scenes']]
+    assert abs(powers[0] - powers[1]) > 0.01 * max(powers)
+    for index, scene in enumerate(m['scenes'], start=1):
+      k = np.load(synthetic.intrinsics_path(tmp_path / domain, synthetic.sequence_folder(index)))
+      np.testing.assert_allclose(k[[0, 1], [0, 1]],
+                                 scene['focal_scale'] * scared.NORMALISED_K[[0, 1], [0, 1]])
+      np.testing.assert_array_equal(k[:, 2], scared.NORMALISED_K[:, 2])
+  assert [s['focal_scale'] for s in meta['endoscope']['scenes']] == [1.0, 1.0]
+  assert [s['texture'] for s in meta['endoscope']['scenes']] == ['tissue', 'tissue']
+  # Many draws: the foundation field of view spans 0.7-1.4 x SCARED's focal length.
+  rng = np.random.default_rng(0)
+  scales = [synthetic.normalised_intrinsics(rng, synthetic.DOMAINS['foundation'])[0, 0] / 0.82
+            for _ in range(40)]
+  assert 0.7 <= min(scales) < 0.8 and 1.3 < max(scales) <= 1.4
+  lights = [synthetic.random_lighting(rng, synthetic.DOMAINS[d], 12.0)
+            for d in ('endoscope', 'foundation') for _ in range(40)]
+  ambient = np.array([l.ambient for l in lights]).reshape(2, 40)
+  offset = np.linalg.norm([l.offset for l in lights], axis=1).reshape(2, 40)
+  assert ambient[0].max() <= 0.05 < ambient[1].max() and offset[0].max() < 2 < offset[1].max()
+
+
+def test_textures_tissue_is_red_generic_is_not():
+  rng = np.random.default_rng(0)
+  for _ in range(4):
+    tissue, _ = synthetic.tissue_texture(rng, 256)
+    generic, wet, name = synthetic.generic_texture(rng, 256)
+    assert name in synthetic.PALETTES and generic.shape == tissue.shape and wet.shape == (768, 256)
+    red_over_green = lambda a: a[..., 0].mean() / a[..., 1].mean()
+    assert red_over_green(tissue) > 2.5 and red_over_green(generic) < 1.4
+
+
+def test_depth_baselines_are_zero_when_images_differ_only_in_scale():
+  rng = np.random.default_rng(0)
+  depth = rng.uniform(5, 70, (6, 8)).astype(np.float32)  # 2x stays below MAX_DEPTH
+  same = synthetic.depth_baselines([depth, 2 * depth, 0.5 * depth])
+  assert same['blind_abs_rel'] < 1e-6 and same['gt_spread'] < 1e-6 and same['frames'] == 3
+  flat = np.full((6, 8), 40.0, np.float32)
+  other = synthetic.depth_baselines([depth, flat])
+  # A constant map is exact for the flat image, the mean map exact for neither.
+  assert other['gt_spread'] > 0.1 and 0 < other['blind_abs_rel']
+  constant = depth_metrics.evaluate_depth([np.ones((6, 8))] * 2, [depth, flat])['abs_rel']
+  assert other['constant_abs_rel'] == pytest.approx(constant)
+
+
+def test_an_image_blind_depth_map_is_a_weak_baseline(tmp_path):
+  """One tiny sequence: its GT varies across frames, and its mean inverse depth applied to every
+  frame scores far worse than the v2 generator's 0.120 (whose GT spread was 0.127)."""
+  synthetic.generate(tmp_path, sequences=1, frames=150, seed=0, height=24, width=30, workers=1)
+  stats = synthetic.split_baselines(tmp_path, 'test')
+  assert stats['frames'] == 30
+  assert stats['gt_spread'] > 0.25 and stats['blind_abs_rel'] > 0.2, stats
+  assert stats['blind_abs_rel'] < stats['constant_abs_rel']
+
+
+def test_stats_command_prints_the_baselines(root, capsys):
+  synthetic.main(['stats', '--root', str(root), '--split', 'val'])
+  out = json.loads(capsys.readouterr().out)
+  assert out == pytest.approx(synthetic.split_baselines(root, 'val'))
+
+
+def test_a_set_from_another_generator_version_or_domain_is_refused(root, tmp_path):
   meta = json.loads((root / synthetic.METADATA).read_text())
-  (tmp_path / synthetic.METADATA).write_text(json.dumps({**meta, 'version': 1}))
-  config = ml_collections.ConfigDict({'root': str(tmp_path)})
-  with pytest.raises(DataError, match='version 1 of the synthetic generator'):
+  (tmp_path / synthetic.METADATA).write_text(json.dumps({**meta, 'version': 2}))
+  config = ml_collections.ConfigDict({
+      'root': str(tmp_path), 'height': 256, 'width': 320,
+      'synthetic': {'domain': 'endoscope', 'sequences': 3, 'frames': 6, 'seed': 0}})
+  with pytest.raises(DataError, match='version 2 of the synthetic generator') as info:
     synthetic.ensure(config)
+  assert f'--out {tmp_path} --domain endoscope --sequences 3 --frames 6' in str(info.value)
   config.root = str(root)
   assert synthetic.ensure(config) == root
+  config.synthetic.domain = 'foundation'
+  with pytest.raises(DataError, match="holds the 'endoscope' domain"):
+    synthetic.ensure(config)

@@ -1,13 +1,22 @@
-"""A procedural endoscopy data set: a textured, folded tissue tube seen by a moving camera.
+"""A procedural endoscopy data set: textured, folded, bending tubes seen by a moving camera.
 
-The embedded default and the test data of the project. Each sequence is a rigid, smoothly
-curving tube (radius ~12 mm, haustra-like folds, lobed cross-section) with a periodic
-tissue texture (fractal mucosa, darker vessels, yellowish fat, a wetness map), seen by a
-pinhole camera with the SCARED intrinsics that moves smoothly down the tube while yawing,
-pitching and rolling. The only light sits at the camera: Lambertian shading and a Blinn-Phong
-highlight (the half vector equals the view direction for a co-located light) with
-inverse-square falloff, then sRGB gamma. Rays are cast for all pixels at once in numpy
-(sphere tracing, then Newton steps), so the default set renders in about a minute on 2 cores.
+The embedded default and the test data of the project, in two domains:
+
+- ``endoscope``: tissue textures (fractal mucosa, darker vessels, yellowish fat, a wetness map;
+  hue and tone vary per sequence), SCARED intrinsics, a light near the camera;
+- ``foundation``: a generic pretraining domain unlike surgery: grey, blue, green, sand or stone
+  palettes in blobs or stripes at several scales, broader lighting, a field of view that varies
+  per sequence (fx, fy × 0.7–1.4) and a wider radius range.
+
+Each sequence is a rigid tube whose centre line bends, whose radius changes along it and between
+sequences, with haustra-like folds whose depth varies along it, and a lobed cross-section. The
+camera moves down it at 0.45–0.75 mm/frame, displaced from the centre line (sometimes close to
+the wall), and looks along the centre line's tangent turned by a per-sequence bias plus slow,
+large yaw and pitch drifts (the far lumen moves to a corner or out of view) and roll. The
+light sits near the camera (a per-sequence offset of a few mm) with a per-sequence power and a
+slow exposure drift: Lambertian shading and a Blinn-Phong highlight with inverse-square falloff,
+then sRGB gamma. Rays are cast for all pixels at once in numpy (sphere tracing, then secant
+steps).
 
 Written in the SCARED layout, so ``ScaredDataset`` reads it::
 
@@ -15,6 +24,7 @@ Written in the SCARED layout, so ``ScaredDataset`` reads it::
   <out>/datasetN/keyframe1/image_02/data/groundtruth/depth{n-1:06d}.png
                                     depth along the optical axis, uint16, DEPTH_SCALE per mm
   <out>/datasetN/keyframe1/camera_poses.npz                     cam_to_world [F, 4, 4], mm
+  <out>/datasetN/keyframe1/intrinsics.npy                       normalised K [3, 3] (as SCARED's)
   <out>/splits/{train,val,test}_files.txt                       SCARED split lines
   <out>/splits/gt_depths.npz                                    test-split GT, key data [N, H, W]
   <out>/splits/test_files_sequence{k}.txt, gt_poses_sq{k}.npz   pose-test trajectories
@@ -26,7 +36,9 @@ millimetres everywhere. ``gt_poses_sq{k}.npz`` line n holds C_n⁻¹·C_{n+1}, t
 maps camera-(n+1) coordinates into camera n — what the pose network returns for
 (view1 = frame n, view2 = frame n+1) (endofast3r_reference.md §3.6, datasets.md §2.6).
 
-  python -m endofast3r_jax.data.synthetic --out DIR --sequences S --frames F [--seed N]
+  python -m endofast3r_jax.data.synthetic --out DIR [--domain endoscope|foundation]
+      [--sequences S] [--frames F] [--seed N] [--height H --width W]
+  python -m endofast3r_jax.data.synthetic stats --root DIR [--split test]
 """
 
 from __future__ import annotations
@@ -39,6 +51,7 @@ import json
 import multiprocessing
 import os
 import pathlib
+import sys
 import time
 from typing import Sequence
 
@@ -56,29 +69,73 @@ DEPTH_SCALE = 100.0  # uint16 depth PNG units per mm (0.01 mm steps, up to 655 m
 MAX_DEPTH = 150.0  # mm; farther surface is marked invalid (0) in the GT
 TABLE_STEP = 0.005  # mm between tabulated z samples of the tube
 CONVERGED = 2e-2  # mm of radial distance that counts as on the wall
-LIGHT_DISTANCE = 13.0  # mm at which a wall facing the light is exposed at 1.0
+LIGHT_DISTANCE = 13.0  # mm at which a wall facing a light of power 1 is exposed at 1.0
 MIN_STEP = 0.25  # mm, the fallback march's smallest step
-LIPSCHITZ = 1.4  # bound on |d(ρ − r)/ds| / |d| for the tube parameters below
 TEXEL = 0.1  # mm per texel along the tube
 TEXTURE_AROUND = 768  # texels around the tube (the full 2π)
 EVAL_STRIDE = 5  # val/test lines take every 5th frame of their sequences
+MAX_OFFSET = 0.75  # largest camera distance from the centre line, a fraction of the free radius
 METADATA = 'synthetic.json'
-VERSION = 2  # 2: SCARED's per-frame rotation (1 turned ~4x faster)
+# 3: two domains; bends, off-axis camera, views towards the wall, radius, folds and lighting that
+# vary (2: SCARED's per-frame rotation; 1 turned ~4x faster).
+VERSION = 3
+# (sequences, frames) of the command line per domain: each renders in ~1-3 min at 128x160.
+DEFAULT_SIZE = {'endoscope': (8, 150), 'foundation': (12, 80)}
+
+
+@dataclasses.dataclass(frozen=True)
+class Domain:
+  """Ranges (uniform draws) of one domain's per-sequence scene parameters."""
+  radius: tuple[float, float]  # mm, the tube's mean radius
+  radius_change: tuple[float, float]  # relative amplitude of the radius change along the tube
+  fold_amp: tuple[float, float]  # mean fold depth, a fraction of the radius
+  focal_scale: tuple[float, float]  # multiplies SCARED's fx and fy
+  light_power: tuple[float, float]
+  light_offset: float  # mm, the largest distance of the light from the camera centre
+  ambient: tuple[float, float]
+  specular: tuple[float, float]
+  tint: float  # largest relative change of the light colour per channel
+  texture: str  # 'tissue' | 'generic'
+
+
+DOMAINS = {
+    'endoscope': Domain(radius=(9.0, 15.0), radius_change=(0.05, 0.25), fold_amp=(0.04, 0.3),
+                        focal_scale=(1.0, 1.0), light_power=(0.8, 1.8), light_offset=2.0,
+                        ambient=(0.02, 0.05), specular=(0.15, 0.4), tint=0.04,
+                        texture='tissue'),
+    'foundation': Domain(radius=(6.0, 24.0), radius_change=(0.05, 0.35), fold_amp=(0.0, 0.35),
+                         focal_scale=(0.7, 1.4), light_power=(0.4, 1.8), light_offset=6.0,
+                         ambient=(0.02, 0.25), specular=(0.0, 1.0), tint=0.15,
+                         texture='generic'),
+}
+
+
+def _sines(z: np.ndarray, amp, freq, phase) -> np.ndarray:
+  """Σ_i amp_i sin(freq_i z + phase_i) over the last axis of the parameters."""
+  a, f, p = (np.asarray(v, np.float64) for v in (amp, freq, phase))
+  return (a * np.sin(f * np.asarray(z, np.float64)[..., None] + p)).sum(-1)
 
 
 @dataclasses.dataclass(frozen=True)
 class Tube:
-  """The cavity: centre line c(z), radius r(z, θ) = R0 (1 + folds(z) + lobes(z, θ)).
+  """The cavity: centre line c(z), radius r(z, θ) = R(z) (1 + folds(z) + lobes(z, θ)).
 
-  folds(z) = −A ((1 + cos(2πz/P + φ)) / 2)² and lobes = Σ_{m=2,3} a_m cos(mθ + κ_m z + ψ_m).
+  R(z) = R0 (1 + Σ b_i sin(ω_i z + χ_i)); folds(z) = −A(z) ((1 + cos(2πz/P + φ)) / 2)² with
+  A(z) = A0 (1 + Σ v_i sin(...)) ≥ 0; lobes = Σ_{m=2,3} a_m cos(mθ + κ_m z + ψ_m).
   The z-dependent terms are tabulated every ``TABLE_STEP`` mm, so one evaluation costs a
   gather and a dozen element-wise operations.
   """
   radius: float
-  centre_amp: tuple[tuple[float, float], tuple[float, float]]  # (x/y, term), mm
-  centre_freq: tuple[tuple[float, float], tuple[float, float]]  # rad/mm
-  centre_phase: tuple[tuple[float, float], tuple[float, float]]
+  centre_amp: tuple[tuple[float, ...], tuple[float, ...]]  # (x/y, term), mm
+  centre_freq: tuple[tuple[float, ...], tuple[float, ...]]  # rad/mm
+  centre_phase: tuple[tuple[float, ...], tuple[float, ...]]
+  radius_amp: tuple[float, ...]  # relative
+  radius_freq: tuple[float, ...]  # rad/mm
+  radius_phase: tuple[float, ...]
   fold_amp: float
+  fold_change: tuple[float, ...]  # relative change of the fold depth along the tube
+  fold_change_freq: tuple[float, ...]  # rad/mm
+  fold_change_phase: tuple[float, ...]
   fold_period: float
   fold_phase: float
   lobe_amp: tuple[float, float]  # cross-section harmonics m = 2, 3
@@ -87,19 +144,44 @@ class Tube:
   z_range: tuple[float, float] = (-400.0, 800.0)
 
   def centre(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    a, f, p = (np.asarray(v) for v in (self.centre_amp, self.centre_freq, self.centre_phase))
-    z = np.asarray(z, np.float64)[..., None]
-    return tuple((a[i] * np.sin(f[i] * z + p[i])).sum(-1) for i in range(2))
+    return tuple(_sines(z, self.centre_amp[i], self.centre_freq[i], self.centre_phase[i])
+                 for i in range(2))
+
+  def mean_radius(self, z: np.ndarray) -> np.ndarray:
+    """R(z), mm: the radius without folds and lobes."""
+    return self.radius * (1 + _sines(z, self.radius_amp, self.radius_freq, self.radius_phase))
+
+  def fold_depth(self, z: np.ndarray) -> np.ndarray:
+    """A(z): the local fold depth, a fraction of R(z)."""
+    change = _sines(z, self.fold_change, self.fold_change_freq, self.fold_change_phase)
+    return self.fold_amp * np.maximum(1 + change, 0.0)
+
+  def free_radius(self, z: np.ndarray) -> np.ndarray:
+    """A lower bound of the wall's distance from the centre line near z, mm."""
+    return self.mean_radius(z) * (1 - self.fold_depth(z) - sum(self.lobe_amp))
 
   @functools.cached_property
   def table(self) -> np.ndarray:
-    """[N, 7] float32 over z: cx, cy, folds, cos ψ2, sin ψ2, cos ψ3, sin ψ3."""
+    """[N, 8] float32 over z: cx, cy, R, folds, cos ψ2, sin ψ2, cos ψ3, sin ψ3."""
     z = np.arange(self.z_range[0], self.z_range[1] + TABLE_STEP, TABLE_STEP)
     cx, cy = self.centre(z)
     ridge = 0.5 + 0.5 * np.cos(2 * np.pi * z / self.fold_period + self.fold_phase)
     psi = [np.asarray(self.lobe_twist)[i] * z + self.lobe_phase[i] for i in range(2)]
-    return np.stack([cx, cy, -self.fold_amp * ridge ** 2, np.cos(psi[0]), np.sin(psi[0]),
-                     np.cos(psi[1]), np.sin(psi[1])], -1).astype(np.float32)
+    return np.stack([cx, cy, self.mean_radius(z), -self.fold_depth(z) * ridge ** 2,
+                     np.cos(psi[0]), np.sin(psi[0]), np.cos(psi[1]), np.sin(psi[1])],
+                    -1).astype(np.float32)
+
+  @functools.cached_property
+  def lipschitz(self) -> float:
+    """A bound on |∇(ρ − r)| near the wall: the cross-section's angular slope, and along z
+    the centre line's and the radius's slopes (finite differences of the table)."""
+    t = self.table.astype(np.float64)
+    centre_slope = np.hypot(np.diff(t[:, 0]), np.diff(t[:, 1])).max() / TABLE_STEP
+    wall = t[:, 2] * (1 + t[:, 3])
+    radius_slope = (np.abs(np.diff(wall)).max() / TABLE_STEP
+                    + t[:, 2].max() * np.dot(self.lobe_amp, np.abs(self.lobe_twist)))
+    around = 1 + 2 * self.lobe_amp[0] + 3 * self.lobe_amp[1]
+    return float(1.05 * np.hypot(around, centre_slope + radius_slope))
 
   def _rows(self, z: np.ndarray) -> np.ndarray:
     # Nearest tabulated sample: at TABLE_STEP the interpolation error is far below CONVERGED.
@@ -114,9 +196,9 @@ class Tube:
     c, s = dx / rho, dy / rho
     cos2, sin2 = c * c - s * s, 2 * c * s
     cos3, sin3 = c * (4 * c * c - 3), s * (3 - 4 * s * s)
-    lobes = (np.float32(self.lobe_amp[0]) * (cos2 * row[..., 3] - sin2 * row[..., 4])
-             + np.float32(self.lobe_amp[1]) * (cos3 * row[..., 5] - sin3 * row[..., 6]))
-    return rho - np.float32(self.radius) * (1 + row[..., 2] + lobes)
+    lobes = (np.float32(self.lobe_amp[0]) * (cos2 * row[..., 4] - sin2 * row[..., 5])
+             + np.float32(self.lobe_amp[1]) * (cos3 * row[..., 6] - sin3 * row[..., 7]))
+    return rho - row[..., 2] * (1 + row[..., 3] + lobes)
 
   def angle(self, p: np.ndarray) -> np.ndarray:
     """θ of points [..., 3] around the centre line."""
@@ -124,20 +206,29 @@ class Tube:
     return np.arctan2(p[..., 1] - row[..., 1], p[..., 0] - row[..., 0])
 
 
-def random_tube(rng: np.random.Generator, length: float) -> Tube:
+def random_tube(rng: np.random.Generator, length: float,
+                domain: Domain = DOMAINS['endoscope']) -> Tube:
   """A random tube long enough for a camera travelling ``length`` mm (and looking 300 mm on)."""
-  pair = lambda lo, hi: tuple(tuple(float(v) for v in row) for row in rng.uniform(lo, hi, (2, 2)))
+  floats = lambda lo, hi, n: tuple(float(v) for v in rng.uniform(lo, hi, n))
+  pairs = lambda lo, hi: tuple(floats(lo, hi, 2) for _ in range(2))
+  # Bends: curvature up to ~1/80 mm⁻¹, so the lumen ahead drifts across the view.
   return Tube(
-      radius=float(rng.uniform(10.0, 14.0)),
-      centre_amp=pair(3.0, 7.0),
-      centre_freq=pair(0.008, 0.02),
-      centre_phase=pair(0, 2 * np.pi),
-      fold_amp=float(rng.uniform(0.12, 0.2)),
-      fold_period=float(rng.uniform(14.0, 22.0)),
+      radius=float(rng.uniform(*domain.radius)),
+      centre_amp=pairs(3.0, 12.0),
+      centre_freq=pairs(0.008, 0.025),
+      centre_phase=pairs(0, 2 * np.pi),
+      radius_amp=tuple(np.array(floats(0.5, 1.0, 2)) * rng.uniform(*domain.radius_change) / 2),
+      radius_freq=floats(0.02, 0.08, 2),
+      radius_phase=floats(0, 2 * np.pi, 2),
+      fold_amp=float(rng.uniform(*domain.fold_amp)),
+      fold_change=floats(0.15, 0.35, 2),
+      fold_change_freq=floats(0.03, 0.1, 2),
+      fold_change_phase=floats(0, 2 * np.pi, 2),
+      fold_period=float(rng.uniform(12.0, 24.0)),
       fold_phase=float(rng.uniform(0, np.pi)),
-      lobe_amp=tuple(float(v) for v in rng.uniform(0.03, 0.07, 2)),
-      lobe_twist=tuple(float(v) for v in rng.uniform(-0.03, 0.03, 2)),
-      lobe_phase=tuple(float(v) for v in rng.uniform(0, 2 * np.pi, 2)),
+      lobe_amp=floats(0.02, 0.07, 2),
+      lobe_twist=floats(-0.03, 0.03, 2),
+      lobe_phase=floats(0, 2 * np.pi, 2),
       z_range=(-400.0, float(length) + 400.0))
 
 
@@ -155,8 +246,9 @@ def _fractal(rng: np.random.Generator, shape: tuple[int, int], beta: float,
   return ((noise - noise.mean()) / (noise.std() + 1e-12)).astype(np.float32)
 
 
-def make_texture(rng: np.random.Generator, along: int) -> tuple[np.ndarray, np.ndarray]:
-  """(albedo [A, L, 3] linear RGB, wetness [A, L]) over (around, along) the tube.
+def tissue_texture(rng: np.random.Generator, along: int) -> tuple[np.ndarray, np.ndarray]:
+  """(albedo [A, L, 3] linear RGB, wetness [A, L]) over (around, along) the tube: mucosa with
+  vessels, capillaries and fat; hue, tone and paleness vary per sequence.
 
   Periodic both ways (FFT synthesis): no seam around the tube, and it repeats every
   ``along × TEXEL`` mm down the tube.
@@ -167,18 +259,57 @@ def make_texture(rng: np.random.Generator, along: int) -> tuple[np.ndarray, np.n
   cells = _fractal(rng, shape, 0.0, low_cut=0.02, high_cut=0.06)
   vessels = np.exp(-(_fractal(rng, shape, 2.0, high_cut=0.05) / 0.08) ** 2)
   capillaries = np.exp(-(_fractal(rng, shape, 1.5, low_cut=0.01, high_cut=0.15) / 0.1) ** 2)
-  fat = 0.7 * np.clip(_fractal(rng, shape, 3.0) - 1.2, 0.0, 1.0)
-  hue = rng.uniform(-0.04, 0.04, 3)
-  mucosa = np.array([0.70, 0.13, 0.09]) + hue
-  vessel = np.array([0.30, 0.02, 0.03])
+  fat = 0.7 * np.clip(_fractal(rng, shape, 3.0) - rng.uniform(1.0, 1.6), 0.0, 1.0)
+  pale = rng.uniform(0.0, 0.4)
+  mucosa = ((1 - pale) * np.array([0.70, 0.13, 0.09]) + pale * np.array([0.78, 0.36, 0.30])
+            + rng.uniform(-0.05, 0.05, 3)) * rng.uniform(0.8, 1.15)
+  vessel = np.array([0.30, 0.02, 0.03]) * rng.uniform(0.8, 1.2)
   fat_colour = np.array([0.75, 0.45, 0.15])
   shade = 1.0 + 0.18 * base + 0.08 * detail + 0.06 * cells
   albedo = mucosa * shade[..., None]
   albedo = albedo * (1 - 0.8 * vessels[..., None]) + vessel * 0.8 * vessels[..., None]
   albedo = albedo * (1 - 0.4 * capillaries[..., None]) + vessel * 0.4 * capillaries[..., None]
   albedo = albedo * (1 - fat[..., None]) + fat_colour * fat[..., None]
-  wetness = np.clip(0.5 + 0.4 * _fractal(rng, shape, 2.5), 0.0, 1.0)
+  wetness = np.clip(0.6 * (_fractal(rng, shape, 2.5) - 0.5), 0.0, 1.0)  # wet patches
   return np.clip(albedo, 0.0, 1.0).astype(np.float32), wetness.astype(np.float32)
+
+
+# Linear-RGB colours of the generic domain's palettes: no tissue reds.
+PALETTES = {
+    'grey': ((0.08, 0.08, 0.08), (0.35, 0.35, 0.35), (0.75, 0.75, 0.72)),
+    'blue': ((0.03, 0.08, 0.25), (0.15, 0.35, 0.65), (0.6, 0.75, 0.9)),
+    'green': ((0.04, 0.18, 0.05), (0.25, 0.5, 0.15), (0.65, 0.8, 0.4)),
+    'sand': ((0.45, 0.35, 0.2), (0.7, 0.6, 0.4), (0.9, 0.85, 0.7)),
+    'stone': ((0.15, 0.15, 0.17), (0.4, 0.38, 0.33), (0.55, 0.6, 0.62)),
+}
+
+
+def generic_texture(rng: np.random.Generator, along: int) -> tuple[np.ndarray, np.ndarray, str]:
+  """(albedo, wetness, palette name) of the generic domain: a palette's three colours laid out
+  as blobs or stripes at a random scale, with fractal shading; periodic like the tissue."""
+  shape = (TEXTURE_AROUND, along)
+  name = str(rng.choice(sorted(PALETTES)))
+  colours = np.array(PALETTES[name]) * rng.uniform(0.85, 1.15, 3)
+  scale = float(np.exp(rng.uniform(np.log(0.004), np.log(0.08))))  # cycles per texel
+  if rng.uniform() < 0.5:  # blobs
+    fields = [_fractal(rng, shape, rng.uniform(1.0, 3.0), high_cut=scale) for _ in range(2)]
+  else:  # stripes: integer cycles around and along, so the texture stays periodic
+    warp = 1.5 * _fractal(rng, shape, 3.0, high_cut=scale)
+    cycles_around = rng.integers(0, int(np.clip(scale * TEXTURE_AROUND, 2, 64)) + 1, 2)
+    cycles_along = np.round(rng.uniform(-1, 1, 2) * scale * along)
+    i, j = np.meshgrid(np.arange(shape[0]) / shape[0], np.arange(shape[1]) / shape[1],
+                       indexing='ij')
+    fields = [np.sin(2 * np.pi * (cycles_around[n] * i + cycles_along[n] * j) + warp
+                     + n * np.pi / 3).astype(np.float32) for n in range(2)]
+  sharp = rng.uniform(1.5, 6.0)
+  w1 = 1 / (1 + np.exp(-sharp * fields[0]))
+  w2 = 1 / (1 + np.exp(-sharp * (fields[1] - 0.5)))
+  albedo = (colours[0] * (1 - w1)[..., None] + colours[1] * w1[..., None])
+  albedo = albedo * (1 - w2)[..., None] + colours[2] * w2[..., None]
+  albedo = albedo * (1 + 0.15 * _fractal(rng, shape, 2.0))[..., None]
+  albedo = albedo * (1 + 0.08 * _fractal(rng, shape, 0.5, low_cut=0.1))[..., None]
+  wetness = np.clip(rng.uniform(0.1, 0.8) + 0.3 * _fractal(rng, shape, 2.5), 0.0, 1.0)
+  return np.clip(albedo, 0.0, 1.0).astype(np.float32), wetness.astype(np.float32), name
 
 
 def _pyramid(image: np.ndarray, levels: int) -> list[np.ndarray]:
@@ -229,24 +360,30 @@ def _rotation(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
 
 
 def camera_path(rng: np.random.Generator, tube: Tube, frames: int) -> np.ndarray:
-  """Smooth camera-to-world poses [F, 4, 4]: forward ~0.6 mm/frame with sway, yaw, pitch, roll."""
+  """Smooth camera-to-world poses [F, 4, 4]: forward 0.45–0.75 mm/frame, off the centre line,
+  looking along its tangent turned by a bias and slow drifts in yaw and pitch, and rolled."""
   t = np.arange(frames, dtype=np.float64)
   speed = rng.uniform(0.45, 0.75)
   z = 10.0 + speed * t + _smooth(rng, t, 3.0, (60, 160))
   cx, cy = tube.centre(z)
-  sway = 0.25 * tube.radius
-  position = np.stack([cx + _smooth(rng, t, sway, (50, 140)),
-                       cy + _smooth(rng, t, sway, (50, 140)), z], -1)
-  # Look down the local tangent of the centre line, then yaw and pitch towards the walls.
+  # Off-axis: a per-sequence displacement plus slow sway, as fractions of the free radius,
+  # squashed smoothly below MAX_OFFSET (so the wall stays a few mm away).
+  heading = rng.uniform(0, 2 * np.pi)
+  offset = rng.uniform(0.0, 0.6) * np.array([np.cos(heading), np.sin(heading)])[:, None]
+  offset = offset + np.stack([_smooth(rng, t, 0.8, (60, 200)) for _ in range(2)])
+  norm = np.linalg.norm(offset, axis=0) + 1e-12
+  offset *= MAX_OFFSET * np.tanh(norm / MAX_OFFSET) / norm * tube.free_radius(z)
+  position = np.stack([cx + offset[0], cy + offset[1], z], -1)
   eps = 1e-3
   tx = (np.array(tube.centre(z + eps)) - np.array(tube.centre(z - eps))) / (2 * eps)
   forward = np.stack([tx[0], tx[1], np.ones_like(z)], -1)
   forward /= np.linalg.norm(forward, axis=-1, keepdims=True)
-  # Amplitudes for SCARED's angular rate: its pose-test trajectories turn by a median 0.0032 and
-  # 0.0035 rad per frame (gt_poses_sq{1,2}); these give ~0.0045 (version 1 turned 4x faster).
-  yaw = _smooth(rng, t, np.deg2rad(7), (70, 180))
-  pitch = _smooth(rng, t, np.deg2rad(5.5), (70, 180))
-  roll = _smooth(rng, t, np.deg2rad(10), (150, 300)) + rng.uniform(0, 2 * np.pi)
+  # Views towards the wall: a per-sequence bias and large, slow drifts (long periods keep the
+  # rate near SCARED's ~0.0035 rad/frame, see test_camera_turns_at_a_learnable_rate).
+  tilt, tilt_heading = np.deg2rad(rng.uniform(0, 30)), rng.uniform(0, 2 * np.pi)
+  yaw = tilt * np.cos(tilt_heading) + _smooth(rng, t, np.deg2rad(40), (250, 600))
+  pitch = tilt * np.sin(tilt_heading) + _smooth(rng, t, np.deg2rad(32), (250, 600))
+  roll = _smooth(rng, t, np.deg2rad(10), (200, 400)) + rng.uniform(0, 2 * np.pi)
   x_axis = np.cross(np.array([0.0, 1.0, 0.0]), forward)
   x_axis /= np.linalg.norm(x_axis, axis=-1, keepdims=True)
   y_axis = np.cross(forward, x_axis)
@@ -260,6 +397,33 @@ def camera_path(rng: np.random.Generator, tube: Tube, frames: int) -> np.ndarray
   return poses
 
 
+@dataclasses.dataclass(frozen=True)
+class Lighting:
+  """A point light near the camera: position in camera coordinates (mm), power, ambient term,
+  highlight strength and colour."""
+  offset: tuple[float, float, float]
+  power: float
+  ambient: float
+  specular: float
+  tint: tuple[float, float, float]
+
+
+def random_lighting(rng: np.random.Generator, domain: Domain, radius: float) -> Lighting:
+  """A random light; its power is relative to a wall ``radius`` mm away (auto exposure)."""
+  direction = rng.standard_normal(2)
+  offset = rng.uniform(0, domain.light_offset) * direction / np.linalg.norm(direction)
+  return Lighting(offset=(float(offset[0]), float(offset[1]), 0.0),
+                  power=float(rng.uniform(*domain.light_power) * (radius / LIGHT_DISTANCE) ** 2),
+                  ambient=float(rng.uniform(*domain.ambient)),
+                  specular=float(rng.uniform(*domain.specular)),
+                  tint=tuple(float(v) for v in 1 + rng.uniform(-domain.tint, domain.tint, 3)))
+
+
+def exposure_drift(rng: np.random.Generator, frames: int) -> np.ndarray:
+  """A slow exposure factor per frame [F], within about ×/÷ 1.3."""
+  return np.exp(_smooth(rng, np.arange(frames, dtype=np.float64), 0.25, (80, 250)))
+
+
 # ---------------------------------------------------------------- rendering
 
 def _trace(tube: Tube, origin: np.ndarray, rays: np.ndarray, s: np.ndarray, sphere_steps: int,
@@ -269,7 +433,7 @@ def _trace(tube: Tube, origin: np.ndarray, rays: np.ndarray, s: np.ndarray, sphe
 
   Returns (s, residual ρ − r at s).
   """
-  step_scale = 1.0 / (LIPSCHITZ * np.linalg.norm(rays, axis=-1))
+  step_scale = 1.0 / (tube.lipschitz * np.linalg.norm(rays, axis=-1))
   prev_s = prev_f = None
   for _ in range(sphere_steps):
     f = tube.signed(origin + s[:, None] * rays)
@@ -308,7 +472,7 @@ def _bracket(tube: Tube, origin: np.ndarray, rays: np.ndarray,
              s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
   """Fallback for grazing rays: sphere steps of at least ``MIN_STEP`` until the wall is
   crossed, then bisection. Returns (s, residual)."""
-  step_scale = 1.0 / (LIPSCHITZ * np.linalg.norm(rays, axis=-1))
+  step_scale = 1.0 / (tube.lipschitz * np.linalg.norm(rays, axis=-1))
   lo, hi = s.copy(), s.copy()
   f = tube.signed(origin + lo[:, None] * rays)
   open_ = f < 0
@@ -331,7 +495,8 @@ def _bracket(tube: Tube, origin: np.ndarray, rays: np.ndarray,
 
 
 def render(tube: Tube, albedo: list[np.ndarray], wetness: list[np.ndarray], pose: np.ndarray,
-           k: np.ndarray, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+           k: np.ndarray, height: int, width: int, lighting: Lighting,
+           exposure: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
   """(RGB float32 [H, W, 3] in [0, 1], depth float32 [H, W] mm with 0 = invalid)."""
   ys, xs = np.mgrid[0:height, 0:width].astype(np.float64)
   pixels = np.stack([xs, ys, np.ones_like(xs)], -1).reshape(-1, 3)
@@ -346,21 +511,32 @@ def render(tube: Tube, albedo: list[np.ndarray], wetness: list[np.ndarray], pose
   normal = np.stack([tube.signed(points + h * e) - f0 for e in np.eye(3, dtype=np.float32)], -1)
   normal /= np.linalg.norm(normal, axis=-1, keepdims=True) + 1e-12
   view = rays / np.linalg.norm(rays, axis=-1, keepdims=True)
-  cos = np.clip((normal * view).sum(-1), 0.0, 1.0)  # the field grows outwards
+  cos_view = np.clip((normal * view).sum(-1), 0.0, 1.0)  # the field grows outwards
+  light = (pose[:3, :3] @ np.asarray(lighting.offset) + pose[:3, 3]).astype(np.float32)
+  to_point = points - light
+  light_distance = np.linalg.norm(to_point, axis=-1)
+  to_point /= light_distance[:, None] + 1e-12
+  cos = np.clip((normal * to_point).sum(-1), 0.0, 1.0)
+  half = to_point + view  # Blinn-Phong, both vectors pointing away from the surface's side
+  half /= np.linalg.norm(half, axis=-1, keepdims=True) + 1e-12
+  cos_half = np.clip((normal * half).sum(-1), 0.0, 1.0)
   distance = depth * np.linalg.norm(rays_cam, axis=-1).astype(np.float32)
   # Texture coordinates: around = θ on the full circle, along = z; the footprint picks the mip.
   around = ((tube.angle(points) / (2 * np.pi)) % 1.0) * albedo[0].shape[0]
   along = points[:, 2] / TEXEL
-  footprint = distance / (k[0, 0] * np.maximum(cos, 0.25)) / TEXEL
+  footprint = distance / (k[0, 0] * np.maximum(cos_view, 0.25)) / TEXEL
   lod = np.clip(np.log2(np.maximum(footprint, 1.0)), 0, len(albedo) - 1)
   shape = (height, width)
   around, along, lod = around.reshape(shape), along.reshape(shape), lod.reshape(shape)
   colour = _sample(albedo, around, along, lod)
   wet = _sample(wetness, around, along, lod)
-  cos, distance = cos.reshape(shape), distance.reshape(shape)
-  falloff = (LIGHT_DISTANCE / np.maximum(distance, 1.0)) ** 2
-  specular = 0.5 * wet * cos ** 40
-  radiance = (colour * (0.03 + 0.97 * cos)[..., None] + specular[..., None]) * falloff[..., None]
+  cos, cos_half = cos.reshape(shape), cos_half.reshape(shape)
+  falloff = (lighting.power * exposure
+             * (LIGHT_DISTANCE / np.maximum(light_distance.reshape(shape), 1.0)) ** 2)
+  specular = lighting.specular * wet * cos_half ** 150
+  shading = lighting.ambient + (1 - lighting.ambient) * cos
+  radiance = ((colour * shading[..., None] + specular[..., None]) * falloff[..., None]
+              * np.asarray(lighting.tint, np.float32))
   rgb = np.clip(radiance, 0.0, 1.0) ** (1 / 2.2)
   depth = depth.reshape(shape)
   depth = np.where(valid.reshape(shape) & (depth < MAX_DEPTH), depth, 0.0)
@@ -384,21 +560,40 @@ def poses_path(root: str | os.PathLike[str], folder: str) -> pathlib.Path:
   return pathlib.Path(root) / folder / 'camera_poses.npz'
 
 
-def _render_sequence(out: str, index: int, frames: int, seed: int, height: int,
-                     width: int) -> None:
-  rng = np.random.default_rng([seed, index])
+def intrinsics_path(root: str | os.PathLike[str], folder: str) -> pathlib.Path:
+  return pathlib.Path(root) / folder / 'intrinsics.npy'
+
+
+def normalised_intrinsics(rng: np.random.Generator, domain: Domain) -> np.ndarray:
+  """SCARED's normalised K with fx and fy scaled by one draw from ``domain.focal_scale``."""
+  k = scared.NORMALISED_K.copy()
+  k[[0, 1], [0, 1]] *= rng.uniform(*domain.focal_scale)
+  return k
+
+
+def _render_sequence(out: str, index: int, frames: int, seed: int, height: int, width: int,
+                     domain_name: str) -> dict:
+  """Renders and writes one sequence; returns its scene parameters for the metadata."""
+  domain = DOMAINS[domain_name]
+  rng = np.random.default_rng([seed, index, list(DOMAINS).index(domain_name)])
   travel = frames * 1.0 + 20.0  # mm, more than the path below covers
-  tube = random_tube(rng, length=travel)
+  tube = random_tube(rng, travel, domain)
   # Texture long enough for the path and the farthest rendered depth, a power of two.
   along = 1 << int(np.ceil(np.log2((travel + 2 * MAX_DEPTH) / TEXEL)))
-  albedo, wetness = make_texture(rng, along)
+  if domain.texture == 'tissue':
+    (albedo, wetness), texture = tissue_texture(rng, along), 'tissue'
+  else:
+    albedo, wetness, texture = generic_texture(rng, along)
   albedo_mips, wet_mips = _pyramid(albedo, 5), _pyramid(wetness, 5)
   poses = camera_path(rng, tube, frames)
-  k, _ = scared.intrinsics(height, width)
+  lighting = random_lighting(rng, domain, tube.radius)
+  exposure = exposure_drift(rng, frames)
+  k_normalised = normalised_intrinsics(rng, domain)
+  k, _ = scared.intrinsics(height, width, k_normalised)
   folder = sequence_folder(index)
   for n in range(1, frames + 1):
     rgb, depth = render(tube, albedo_mips, wet_mips, poses[n - 1], k.astype(np.float64),
-                        height, width)
+                        height, width, lighting, float(exposure[n - 1]))
     path = scared.image_path(out, folder, n)
     path.parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(path), cv2.cvtColor(np.round(rgb * 255).astype(np.uint8), cv2.COLOR_RGB2BGR))
@@ -406,6 +601,10 @@ def _render_sequence(out: str, index: int, frames: int, seed: int, height: int,
     dpath.parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(dpath), np.round(depth * DEPTH_SCALE).astype(np.uint16))
   np.savez(poses_path(out, folder), cam_to_world=poses)
+  np.save(intrinsics_path(out, folder), k_normalised)
+  return {'radius': tube.radius, 'fold_amp': tube.fold_amp, 'texture': texture,
+          'focal_scale': float(k_normalised[0, 0] / scared.NORMALISED_K[0, 0]),
+          'light_power': lighting.power, 'ambient': lighting.ambient}
 
 
 def relative_poses(cam_to_world: np.ndarray) -> np.ndarray:
@@ -451,26 +650,29 @@ def _write_splits(out: pathlib.Path, sequences: int, frames: int) -> dict[str, i
 
 
 def generate(out_dir: str | os.PathLike[str], sequences: int, frames: int, seed: int,
-             height: int = 256, width: int = 320, workers: int | None = None) -> dict:
-  """Renders ``sequences`` × ``frames`` frames into ``out_dir``; returns the metadata written."""
+             height: int = 256, width: int = 320, workers: int | None = None,
+             domain: str = 'endoscope') -> dict:
+  """Renders ``sequences`` × ``frames`` frames of ``domain`` into ``out_dir``; returns the
+  metadata written."""
   if sequences < 1 or frames < 3:
     raise ValueError(f'need at least 1 sequence of 3 frames, got {sequences} x {frames}')
+  if domain not in DOMAINS:
+    raise ValueError(f'unknown domain {domain!r}; one of {sorted(DOMAINS)}')
   out = pathlib.Path(out_dir)
   out.mkdir(parents=True, exist_ok=True)
   workers = workers or min(sequences, os.cpu_count() or 1)
-  args = [(str(out), s, frames, seed, height, width) for s in range(1, sequences + 1)]
+  args = [(str(out), s, frames, seed, height, width, domain) for s in range(1, sequences + 1)]
   if workers > 1:
     # spawn, not fork: the caller may be a training process with JAX's threads running.
     context = multiprocessing.get_context('spawn')
     with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context) as pool:
-      list(pool.map(_render_sequence, *zip(*args)))
+      scenes = list(pool.map(_render_sequence, *zip(*args)))
   else:
-    for a in args:
-      _render_sequence(*a)
+    scenes = [_render_sequence(*a) for a in args]
   counts = _write_splits(out, sequences, frames)
-  meta = {'version': VERSION, 'sequences': sequences, 'frames': frames, 'seed': seed,
-          'height': height, 'width': width, 'depth_scale': DEPTH_SCALE, 'units': 'mm',
-          'roles': split_roles(sequences), 'lines': counts}
+  meta = {'version': VERSION, 'domain': domain, 'sequences': sequences, 'frames': frames,
+          'seed': seed, 'height': height, 'width': width, 'depth_scale': DEPTH_SCALE,
+          'units': 'mm', 'roles': split_roles(sequences), 'lines': counts, 'scenes': scenes}
   (out / METADATA).write_text(json.dumps(meta, indent=2))
   return meta
 
@@ -481,22 +683,60 @@ def is_generated(root: str | os.PathLike[str]) -> bool:
 
 def ensure(data_cfg) -> pathlib.Path:
   """Generates ``data_cfg.synthetic`` into ``data_cfg.root`` unless it already holds a set;
-  a set from another version of the generator is an error (its motion differs)."""
+  a set from another version of the generator is an error (its scenes differ)."""
   root = pathlib.Path(data_cfg.root)
+  s = data_cfg.synthetic
   if not is_generated(root):
-    s = data_cfg.synthetic
-    generate(root, s.sequences, s.frames, s.seed, data_cfg.height, data_cfg.width)
+    generate(root, s.sequences, s.frames, s.seed, data_cfg.height, data_cfg.width,
+             domain=s.domain)
     return root
   path = root / METADATA
   try:
-    version = json.loads(path.read_text()).get('version')
+    meta = json.loads(path.read_text())
+    version, domain = meta.get('version'), meta.get('domain')
   except (OSError, ValueError, AttributeError) as e:
     raise DataError(f'{path}: cannot read the synthetic set\'s metadata: {e}') from e
+  regenerate = (f'Delete {root} and regenerate it: python -m endofast3r_jax.data.synthetic '
+                f'--out {root} --domain {s.domain} --sequences {s.sequences} --frames '
+                f'{s.frames} --seed {s.seed} --height {data_cfg.height} --width {data_cfg.width}')
   if version != VERSION:
     raise DataError(f'{path}: written by version {version} of the synthetic generator; this '
-                    f'code reads version {VERSION}. Delete {root} and regenerate it: '
-                    f'python -m endofast3r_jax.data.synthetic --out {root}')
+                    f'code reads version {VERSION}. {regenerate}')
+  if domain != s.domain:
+    raise DataError(f'{path}: holds the {domain!r} domain, the config asks for {s.domain!r}. '
+                    f'{regenerate}')
   return root
+
+
+# ---------------------------------------------------------------- baselines
+
+def depth_baselines(depths: Sequence[np.ndarray]) -> dict[str, float]:
+  """Image-blind references on GT depths (each [H, W] mm, 0 = invalid), scored like a
+  prediction (median-scaled per image, ``evaluate_depth``):
+
+  - ``blind_abs_rel``: the mean GT inverse depth over the images, per pixel, for every image;
+  - ``constant_abs_rel``: a constant map;
+  - ``gt_spread``: mean over pixels of the across-image std of median-normalised inverse
+    depth, over the mean over pixels of its across-image mean.
+  """
+  from endofast3r_jax.evaluation import depth_metrics  # imports JAX; the renderers need none
+  gt = np.stack(depths).astype(np.float64)
+  valid = (gt > depth_metrics.MIN_DEPTH) & (gt < depth_metrics.MAX_DEPTH)
+  inverse = np.where(valid, 1 / np.where(valid, gt, 1.0), np.nan)
+  with np.errstate(all='ignore'):
+    mean_map = np.nanmean(inverse, 0)
+    normalised = inverse / np.nanmedian(inverse, axis=(1, 2), keepdims=True)
+    spread = np.nanmean(np.nanstd(normalised, 0)) / np.nanmean(np.nanmean(normalised, 0))
+  mean_map = np.where(np.isnan(mean_map), np.nanmean(inverse), mean_map)
+  score = lambda disp: depth_metrics.evaluate_depth([disp] * len(gt), list(gt))['abs_rel']
+  return {'blind_abs_rel': score(mean_map), 'constant_abs_rel': score(np.ones(gt.shape[1:])),
+          'gt_spread': float(spread), 'frames': len(gt)}
+
+
+def split_baselines(root: str | os.PathLike[str], split: str = 'test') -> dict[str, float]:
+  """:func:`depth_baselines` over the GT of ``<root>/splits/<split>_files.txt``."""
+  lines = splits_lib.read_split(pathlib.Path(root) / 'splits' / f'{split}_files.txt')
+  return depth_baselines([read_depth(root, line) for line in lines])
 
 
 # ---------------------------------------------------------------- reading (ScaredDataset hooks)
@@ -530,24 +770,48 @@ def pose_fn(root: str | os.PathLike[str]):
   return poses
 
 
-def main(argv: Sequence[str] | None = None) -> None:
+def _generate_main(argv: Sequence[str]) -> None:
   parser = argparse.ArgumentParser(
       prog='python -m endofast3r_jax.data.synthetic',
-      description='Render the synthetic endoscopy data set in the SCARED layout.')
+      description='Render the synthetic endoscopy data set in the SCARED layout '
+                  '(or "stats --root DIR": its image-blind depth baselines).')
   parser.add_argument('--out', required=True, help='output folder (created)')
-  parser.add_argument('--sequences', type=int, default=3, help='number of sequences (3)')
-  parser.add_argument('--frames', type=int, default=200, help='frames per sequence (200)')
+  parser.add_argument('--domain', choices=sorted(DOMAINS), default='endoscope')
+  parser.add_argument('--sequences', type=int, default=None,
+                      help='number of sequences (endoscope 8, foundation 12)')
+  parser.add_argument('--frames', type=int, default=None,
+                      help='frames per sequence (endoscope 150, foundation 80)')
   parser.add_argument('--seed', type=int, default=0, help='random seed (0)')
   parser.add_argument('--height', type=int, default=256)
   parser.add_argument('--width', type=int, default=320)
   parser.add_argument('--workers', type=int, default=None,
                       help='processes (default: one per sequence, at most the CPU count)')
   args = parser.parse_args(argv)
+  sequences, frames = DEFAULT_SIZE[args.domain]
+  sequences, frames = args.sequences or sequences, args.frames or frames
   start = time.perf_counter()
-  meta = generate(args.out, args.sequences, args.frames, args.seed, args.height, args.width,
-                  args.workers)
-  print(f'wrote {args.sequences} x {args.frames} frames of {args.height}x{args.width} to '
+  meta = generate(args.out, sequences, frames, args.seed, args.height, args.width,
+                  args.workers, args.domain)
+  print(f'wrote {sequences} x {frames} {args.domain} frames of {args.height}x{args.width} to '
         f'{args.out} in {time.perf_counter() - start:.1f} s; lines {meta["lines"]}')
+
+
+def _stats_main(argv: Sequence[str]) -> None:
+  parser = argparse.ArgumentParser(
+      prog='python -m endofast3r_jax.data.synthetic stats',
+      description='Image-blind depth baselines of a generated set\'s split.')
+  parser.add_argument('--root', required=True)
+  parser.add_argument('--split', default='test', help='train | val | test (test)')
+  args = parser.parse_args(argv)
+  print(json.dumps(split_baselines(args.root, args.split)))
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+  argv = sys.argv[1:] if argv is None else list(argv)
+  if argv[:1] == ['stats']:
+    _stats_main(argv[1:])
+  else:
+    _generate_main(argv)
 
 
 if __name__ == '__main__':

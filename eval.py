@@ -6,15 +6,18 @@ A trained run (the params-only item of its orbax checkpoints)::
         --config.data.root=/data/SCARED --config.data.gt_depths=/data/SCARED/gt_depths.npz \\
         [--hamlyn_root=/data/hamlyn] [--stereomis_root=/data/StereoMIS]
 
-Zero-shot rows of Table 1 (official checkpoints, no training)::
+Zero-shot rows of Table 1 (official checkpoints, no training), alone or beside a run::
 
     python eval.py --config configs/scared.py --zero_shot dav2 --dav2_checkpoint depth_anything_v2_vits.pth ...
     python eval.py --config configs/scared.py --zero_shot reloc3r --reloc3r_checkpoint Reloc3r-512.pth ...
+    python eval.py --config configs/scared.py --checkpoint runs/scared \\
+        --dav2_checkpoint depth_anything_v2_vits.pth --reloc3r_checkpoint Reloc3r-512.pth ...
 
 Saved relative poses (npz, key ``data``, [N, 4, 4])::
 
     python eval.py pose --pred pred_poses_sq1.npz --gt gt_poses_sq1.npz
 
+Every table has the sanity baselines' rows and the depth predictions' image dependence.
 The markdown table (Table 1's columns) is printed and written with a JSON file to
 ``--out`` (default: the checkpoint directory), with TUM trajectories, trajectory plots and
 depth colour maps under ``<out>/eval_exports``. See docs/evaluation.md.
@@ -61,19 +64,38 @@ def pose_command() -> None:
   print(protocols.format_pose(res))
 
 
-def _predictor(config):
-  """(predictor, Table-1 extras, output folder) for the flags given."""
+def _zero_shot(config, model: str):
+  """(predictor, no extras, its export folder name) of a zero-shot foundation model."""
   from endofast3r_jax.evaluation import predictors
-  if _ZERO_SHOT.value == 'dav2':
+  if model == 'dav2':
     if not _DAV2.value:
       raise app.UsageError('--zero_shot dav2 needs --dav2_checkpoint')
-    return predictors.zero_shot_dav2(_DAV2.value), {}, _OUT.value or 'runs/zero_shot_dav2'
-  if _ZERO_SHOT.value == 'reloc3r':
-    if not _RELOC3R.value:
-      raise app.UsageError('--zero_shot reloc3r needs --reloc3r_checkpoint')
-    return predictors.zero_shot_reloc3r(_RELOC3R.value), {}, _OUT.value or 'runs/zero_shot_reloc3r'
+    return predictors.zero_shot_dav2(_DAV2.value, config), {}, 'zero_shot_dav2'
+  if not _RELOC3R.value:
+    raise app.UsageError('--zero_shot reloc3r needs --reloc3r_checkpoint')
+  return predictors.zero_shot_reloc3r(_RELOC3R.value, config), {}, 'zero_shot_reloc3r'
+
+
+def _predictors(config):
+  """([(predictor, Table-1 extras, export folder name)], output folder) for the flags given.
+
+  The first predictor is the run's (or the ``--zero_shot`` model's) and carries the baselines;
+  a run is followed by the zero-shot models whose checkpoints are given.
+  """
+  if _ZERO_SHOT.value:
+    predictor, extras, _ = _zero_shot(config, _ZERO_SHOT.value)
+    return [(predictor, extras, '')], _OUT.value or f'runs/zero_shot_{_ZERO_SHOT.value}'
   if not _CHECKPOINT.value:
     raise app.UsageError('give --checkpoint (a run), --zero_shot, or the `pose` command')
+  trained = _trained(config)
+  zero_shot = [_zero_shot(config, m) for m, path in (('dav2', _DAV2.value),
+                                                     ('reloc3r', _RELOC3R.value)) if path]
+  return [trained, *zero_shot], _OUT.value or _CHECKPOINT.value
+
+
+def _trained(config):
+  """(predictor, Table-1 extras, export folder name) of the run of --checkpoint."""
+  from endofast3r_jax.evaluation import predictors
   step = _STEP.value
   step = int(step) if step is not None and step.isdigit() else step
   model, variables, built = predictors.load_trained(config, _CHECKPOINT.value, step,
@@ -84,7 +106,7 @@ def _predictor(config):
   probe = np.zeros((1, config.data.height, config.data.width, 3), np.float32)
   extras = {'total_m': total, 'train_m': trainable,
             'speed_ms': predictors.latency_ms(predictor.depth, probe)}
-  return predictor, extras, _OUT.value or _CHECKPOINT.value
+  return predictor, extras, ''
 
 
 def _with_dataset(config, dataset: str, root: str, split: str):
@@ -95,30 +117,39 @@ def _with_dataset(config, dataset: str, root: str, split: str):
   return config
 
 
-def run(config) -> dict:
-  """Every protocol that the config (and the extra dataset roots) allow; returns the results."""
+def evaluate(predictor, extras: dict, config, exports: str | None, scored: set) -> dict:
+  """Every protocol that the config (and the extra dataset roots) allow for one predictor.
+
+  The baselines are scored with the first predictor that runs a protocol (``scored`` holds
+  the protocols done).
+  """
   from endofast3r_jax.evaluation import protocols
-  from endofast3r_jax.evaluation import report
-  predictor, extras, out_dir = _predictor(config)
-  exports = os.path.join(out_dir, 'eval_exports') if config.eval.export_images else None
   results = {'method': predictor.name, 'depth': {}, 'pose': {}, **extras}
 
   def sub(name):
     return os.path.join(exports, name) if exports else None
+
+  def first(*protocol):
+    new = protocol not in scored
+    scored.add(protocol)
+    return new
 
   dataset = config.data.dataset
   if dataset in ('scared', 'synthetic'):
     label = 'SCARED' if dataset == 'scared' else 'synthetic'
     if predictor.depth is not None:
       print(f'== {label} depth')
-      results['depth'][label] = protocols.scared_depth(predictor, config,
-                                                       export_dir=sub(f'{dataset}_depth'))
+      results['depth'][label] = protocols.scared_depth(
+          predictor, config, with_baselines=first('depth', label),
+          export_dir=sub(f'{dataset}_depth'))
       print(protocols.format_depth(results['depth'][label]))
     if predictor.pose is not None:
       results['pose'][label] = {}
       for seq in protocols.pose_sequences(config):
         print(f'== {label} pose, trajectory {seq}')
-        res = protocols.scared_pose(predictor, config, seq, export_dir=sub('trajectories'))
+        res = protocols.scared_pose(predictor, config, seq,
+                                    with_baselines=first('pose', label, seq),
+                                    export_dir=sub('trajectories'))
         results['pose'][label][str(seq)] = res
         print(protocols.format_pose(res))
   hamlyn_root = _HAMLYN.value or (config.data.root if dataset == 'hamlyn' else None)
@@ -126,18 +157,40 @@ def run(config) -> dict:
     print('== Hamlyn depth')
     results['depth']['Hamlyn'] = protocols.hamlyn_depth(
         predictor, _with_dataset(config, 'hamlyn', hamlyn_root, 'hamlyn'),
-        export_dir=sub('hamlyn_depth'))
+        with_baselines=first('depth', 'Hamlyn'), export_dir=sub('hamlyn_depth'))
     print(protocols.format_depth(results['depth']['Hamlyn']))
   stereomis_root = _STEREOMIS.value or (config.data.root if dataset == 'stereomis' else None)
   if stereomis_root and predictor.pose is not None:
     print('== StereoMIS pose')
     res = protocols.stereomis_pose(predictor, _with_dataset(config, 'stereomis', stereomis_root,
                                                             'stereomis'),
+                                   with_baselines=first('pose', 'StereoMIS'),
                                    export_dir=sub('trajectories'))
     results['pose']['StereoMIS'] = {res.pop('sequence'): res}
     print(protocols.format_pose(res))
+  return results
 
-  rows = report.rows_from_results(results, predictor.name)
+
+def run(config) -> dict:
+  """Every predictor the flags give through :func:`evaluate`; writes and returns the results.
+
+  The first predictor's results are the top level, the zero-shot models evaluated beside a
+  run go under ``zero_shot`` (by name); the table has every row, zero-shot rows first.
+  """
+  from endofast3r_jax.evaluation import report
+  methods, out_dir = _predictors(config)
+  exports = os.path.join(out_dir, 'eval_exports') if config.eval.export_images else None
+  scored = set()
+  evaluated = []
+  for predictor, extras, folder in methods:
+    print(f'==== {predictor.name}')
+    evaluated.append(evaluate(predictor, extras, config,
+                              os.path.join(exports, folder) if exports else None, scored))
+  results, others = evaluated[0], evaluated[1:]
+  if others:
+    results['zero_shot'] = {r['method']: r for r in others}
+  rows = report.group_by_dataset([row for r in [*others, results]
+                                  for row in report.rows_from_results(r, r['method'])])
   if _PUBLISHED.value:
     rows += list(report.PUBLISHED)
   table = report.table1_markdown(rows)

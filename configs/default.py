@@ -204,6 +204,11 @@ def get_config() -> ml_collections.ConfigDict:
       'min_depth': 1e-3,
       'max_depth': 150.0,
       'export_images': True,
+      # Zero-shot rows (eval.py --dav2_checkpoint / --reloc3r_checkpoint): DA V2's keep-aspect
+      # input size (518 for the official models) and Reloc3r's long side (512 for Reloc3r-512).
+      # The networks' sizes are model.depth's overrides and model.pose's.
+      'zero_shot_depth_input_size': 518,
+      'zero_shot_pose_width': 512,
       # Validate once before the first step too: the baseline of the starting weights.
       'validate_at_start': True,
   })

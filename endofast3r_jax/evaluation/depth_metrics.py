@@ -66,6 +66,12 @@ def resize_disparity(disp: np.ndarray, height: int, width: int) -> np.ndarray:
   return cv2.resize(disp, (width, height), interpolation=cv2.INTER_LINEAR)
 
 
+def valid_mask(gt_depth: np.ndarray, min_depth: float = MIN_DEPTH,
+               max_depth: float = MAX_DEPTH) -> np.ndarray:
+  """The protocol's valid ground-truth pixels, ``min_depth < gt < max_depth``."""
+  return np.logical_and(gt_depth > min_depth, gt_depth < max_depth)
+
+
 @dataclasses.dataclass(frozen=True)
 class FrameResult:
   """Errors of one image (``None`` when it has no valid ground truth) and its scale ratio."""
@@ -89,7 +95,7 @@ def evaluate_frame(scaled_disp: np.ndarray, gt_depth: np.ndarray, *,
     raise ValueError(f'expected an [H, W] ground-truth depth, got shape {gt_depth.shape}')
   disp = resize_disparity(scaled_disp, *gt_depth.shape)
   pred_depth = 1.0 / disp
-  mask = np.logical_and(gt_depth > min_depth, gt_depth < max_depth)
+  mask = valid_mask(gt_depth, min_depth, max_depth)
   if not mask.any():
     return FrameResult(None, float('nan'))
   pred = pred_depth[mask]

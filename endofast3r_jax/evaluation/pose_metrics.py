@@ -8,6 +8,8 @@ EndoDAC and Endo-FASt3r on SCARED (and, by inference, for StereoMIS in Table 3):
   identity by right-multiplication ``c <- c @ T`` into ``n_i`` positions (origin included);
 * the first points are aligned by an offset, the scale is ``s = sum(gt . p) / sum(p^2)`` and
   ``ATE_i = sqrt(sum ||s p - gt||^2) / n_i`` (the root of the sum, divided by n; not an RMSE);
+  a snippet whose prediction does not move (``sum p^2 = 0``, where the reference divides by
+  zero) has s = 0, as every scale gives the same error;
 * ``RE_i`` is the mean over the same ``n_i`` chained rotations of the angle of
   ``R_pred @ inv(R_gt)``, the identity first rotation included (radians).
 
@@ -69,7 +71,9 @@ def snippet_ate(gt_xyz: np.ndarray, pred_xyz: np.ndarray, valid: np.ndarray) -> 
   """Per-snippet ATE of [S, L, 3] positions, with [S, L] validity (``protocols.md`` §5.3)."""
   w = valid[..., None].astype(np.float64)
   pred_xyz = pred_xyz + (gt_xyz[:, :1] - pred_xyz[:, :1])
-  scale = np.sum(gt_xyz * pred_xyz * w, axis=(1, 2)) / np.sum(pred_xyz**2 * w, axis=(1, 2))
+  num = np.sum(gt_xyz * pred_xyz * w, axis=(1, 2))
+  den = np.sum(pred_xyz**2 * w, axis=(1, 2))
+  scale = np.divide(num, den, out=np.zeros_like(num), where=den > 0)
   err = (scale[:, None, None] * pred_xyz - gt_xyz) * w
   return np.sqrt(np.sum(err**2, axis=(1, 2))) / valid.sum(axis=1)
 
@@ -123,7 +127,10 @@ def umeyama(source: np.ndarray, target: np.ndarray,
     sign[2, 2] = -1.0
   rot = u @ sign @ vt
   var_s = np.mean(np.sum(xs**2, axis=1))
-  scale = float(np.trace(np.diag(d) @ sign) / var_s) if with_scale else 1.0
+  if not with_scale:
+    scale = 1.0
+  else:  # a motionless source is best collapsed onto the target's centroid
+    scale = float(np.trace(np.diag(d) @ sign) / var_s) if var_s > 0 else 0.0
   return rot, mu_t - scale * rot @ mu_s, scale
 
 

@@ -84,17 +84,26 @@ def trained(config, model, variables: dict[str, Any], name: str = 'Endo-FASt3r')
   return Predictor(name, depth, pose)
 
 
-def zero_shot_dav2(path: str, input_size: int = 518) -> Predictor:
+DEPTH_SIZE_FIELDS = ('width', 'depth', 'num_heads', 'features', 'out_channels', 'out_indices')
+
+
+def zero_shot_dav2(path: str, config) -> Predictor:
   """Depth Anything V2 (relative head) with its own preprocessing, no training (Table 1).
 
-  Each frame is resized keep-aspect to ``input_size`` (multiple of 14, cubic) and ImageNet
-  normalised, as the original repository's ``infer_image``; the relative disparity is then
-  median-scaled by the protocol like any other.
+  The network's sizes are ``config.model.depth``'s overrides (with its ``variant``; with none,
+  the variant comes from the checkpoint). Each frame is resized keep-aspect to
+  ``config.eval.zero_shot_depth_input_size`` (multiple of 14, cubic; 518 for the official
+  models) and ImageNet normalised, as the original repository's ``infer_image``; the relative
+  disparity is then median-scaled by the protocol like any other.
   """
   from endofast3r_jax import pretrained
   from endofast3r_jax.models import depth_anything
-  model, variables = pretrained.depth_anything_v2(path, head='relative')
+  depth_cfg = config.model.depth
+  sizes = {k: depth_cfg[k] for k in DEPTH_SIZE_FIELDS if depth_cfg[k] is not None}
+  variant = depth_cfg.variant if sizes else None
+  model, variables = pretrained.depth_anything_v2(path, head='relative', variant=variant, **sizes)
   apply = jax.jit(functools.partial(model.apply, train=False))
+  input_size = int(config.eval.zero_shot_depth_input_size)
 
   def depth(images: np.ndarray) -> np.ndarray:
     x = np.concatenate([depth_anything.preprocess_for_depth_anything(im, input_size)
@@ -105,12 +114,23 @@ def zero_shot_dav2(path: str, input_size: int = 518) -> Predictor:
   return Predictor('Zero-shot DA V2', depth=depth)
 
 
-def zero_shot_reloc3r(path: str, size: int = 512) -> Predictor:
-  """Reloc3r-512 (9-D / SVD head) with its own PIL preprocessing, no training (Table 1)."""
+POSE_SIZE_FIELDS = ('enc_width', 'enc_depth', 'enc_heads', 'dec_width', 'dec_depth', 'dec_heads',
+                    'mlp_ratio', 'head_width')
+
+
+def zero_shot_reloc3r(path: str, config) -> Predictor:
+  """Reloc3r (9-D / SVD head) with its own PIL preprocessing, no training (Table 1).
+
+  The network's sizes are ``config.model.pose``'s (Reloc3r-512's in the default config); the
+  frames are resized to a long side of ``config.eval.zero_shot_pose_width`` (512) and
+  centre-cropped to multiples of 16, as Reloc3r's ``load_images``.
+  """
   from endofast3r_jax import pretrained
   from endofast3r_jax.models import reloc3r
-  model, variables = pretrained.reloc3r(path, head='reloc3r')
+  sizes = {k: config.model.pose[k] for k in POSE_SIZE_FIELDS}
+  model, variables = pretrained.reloc3r(path, head='reloc3r', **sizes)
   apply = jax.jit(functools.partial(model.apply, train=False))
+  size = int(config.eval.zero_shot_pose_width)
 
   def prep(images: np.ndarray) -> jnp.ndarray:
     return jnp.asarray(np.stack([reloc3r.preprocess_reloc3r_image(im, size) for im in images]))

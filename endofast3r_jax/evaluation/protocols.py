@@ -10,6 +10,10 @@
   kinematics, the same snippet ATE plus the Sim(3) ATE-RMSE (``datasets.md`` §2.6).
 * Synthetic: the same depth and pose protocols on the generated test split and GT.
 
+Every protocol also scores the sanity baselines of :mod:`baselines` through the same code
+(``result['baselines']``, unless ``with_baselines=False``) and, for depth, the method's
+image-dependence figure (``pred_spread``, ``gt_spread``, ``spread_ratio``).
+
 A predictor maps host float32 images in [0, 1] to the protocol's quantities; the model,
 its weights and its preprocessing live in the predictor (see ``eval.py``).
 """
@@ -24,6 +28,7 @@ from typing import Any, Callable, Iterable, Iterator
 
 import numpy as np
 
+from endofast3r_jax.evaluation import baselines
 from endofast3r_jax.evaluation import depth_metrics
 from endofast3r_jax.evaluation import exports
 from endofast3r_jax.evaluation import pose_metrics
@@ -61,29 +66,48 @@ def _batched(items: Iterable[Any], size: int) -> Iterator[list[Any]]:
 
 # ------------------------------------------------------------------------------------ depth
 def evaluate_depth_stream(predictor: Predictor, samples: Iterable[tuple[np.ndarray, np.ndarray]],
-                          *, batch_size: int, min_depth: float, max_depth: float,
+                          gt_stats: baselines.GroundTruthStats, *, batch_size: int,
+                          min_depth: float, max_depth: float, with_baselines: bool = True,
                           export_dir: str | None = None, export_every: int = 50,
-                          log: Callable[[str], None] = print) -> dict[str, float]:
+                          log: Callable[[str], None] = print) -> dict[str, Any]:
   """Depth metrics over ``(image [H, W, 3], gt [h, w])`` pairs, predicted ``batch_size`` at a time.
 
-  Every ``export_every``-th disparity is written as a colour map under ``export_dir``.
+  ``gt_stats`` (:func:`baselines.ground_truth_stats` of the same ground truths) gives the
+  image-blind baseline and the pixels of the spread. The method's metrics and spread are at the
+  top level, each baseline's under ``baselines``. Every ``export_every``-th disparity is written
+  as a colour map under ``export_dir``.
   """
   if predictor.depth is None:
     raise ValueError(f'{predictor.name} has no depth network')
-  acc = depth_metrics.DepthAccumulator(min_depth=min_depth, max_depth=max_depth)
+  names = ('method', *(baselines.DEPTH_BASELINES if with_baselines else ()))
+  accs = {name: depth_metrics.DepthAccumulator(min_depth=min_depth, max_depth=max_depth)
+          for name in names}
+  spreads = {name: baselines.SpreadAccumulator(gt_stats.always_valid) for name in names}
+  gt_spread = baselines.SpreadAccumulator(gt_stats.always_valid)
   index = 0
   start = time.perf_counter()
   for batch in _batched(samples, batch_size):
     images = np.stack([image for image, _ in batch])
     disps = np.asarray(predictor.depth(images))
     for disp, (_, gt) in zip(disps, batch):
-      acc.add(disp, gt)
+      for name in names:
+        pred = (depth_metrics.resize_disparity(disp, *gt.shape) if name == 'method' else
+                baselines.baseline_disparity(name, gt_stats, gt.shape))
+        accs[name].add(pred, gt)
+        spreads[name].add(pred)
+      gt_spread.add(baselines.inverse_ground_truth(
+          gt, depth_metrics.valid_mask(gt, min_depth, max_depth)))
       if export_dir and index % export_every == 0:
         exports.save_depth_png(os.path.join(export_dir, f'{index:06d}.png'), disp)
       index += 1
-  summary = acc.summary()
+  results = {name: {**accs[name].summary(), **baselines.spread_summary(spreads[name], gt_spread)}
+             for name in names}
+  summary = results.pop('method')
+  if with_baselines:
+    summary['baselines'] = results
   log(f'  {index} frames in {time.perf_counter() - start:.1f} s; scale ratio median '
-      f'{summary["ratio_median"]:.3f}, std {summary["ratio_std"]:.3f}')
+      f'{summary["ratio_median"]:.3f}, std {summary["ratio_std"]:.3f}; spread ratio '
+      f'{summary["spread_ratio"]:.3f}')
   return summary
 
 
@@ -101,33 +125,56 @@ def predict_relative_poses(predictor: Predictor, pairs: Iterable[tuple[np.ndarra
   return np.concatenate(out)
 
 
-def score_trajectory(pred: np.ndarray, gt: np.ndarray, *, snippet_length: int = 5,
-                     export_dir: str | None = None, name: str = 'trajectory',
-                     units: str = 'mm') -> dict[str, Any]:
-  """Snippet ATE / RE and Sim(3) ATE-RMSE of relative poses; writes TUM files and a plot."""
+def _trajectory_summary(pred: np.ndarray, gt: np.ndarray, snippet_length: int) -> dict[str, Any]:
   res = pose_metrics.evaluate_relative_poses(pred, gt, snippet_length)
-  pred_c2w, gt_c2w = pose_metrics.chain_poses(pred), pose_metrics.chain_poses(gt)
   summary = {k: res[k] for k in ('ate_mean', 'ate_std', 're_mean', 're_std', 'num_snippets')}
-  summary['ate_rmse_sim3'] = pose_metrics.aligned_ate_rmse(pred_c2w, gt_c2w)
+  summary['ate_rmse_sim3'] = pose_metrics.aligned_ate_rmse(pose_metrics.chain_poses(pred),
+                                                           pose_metrics.chain_poses(gt))
+  return summary
+
+
+def score_trajectory(pred: np.ndarray, gt: np.ndarray, *, snippet_length: int = 5,
+                     with_baselines: bool = True, export_dir: str | None = None,
+                     name: str = 'trajectory', units: str = 'mm') -> dict[str, Any]:
+  """Snippet ATE / RE and Sim(3) ATE-RMSE of relative poses; writes TUM files and a plot.
+
+  The pose baselines, scored by the same code, go under ``baselines``.
+  """
+  summary = _trajectory_summary(pred, gt, snippet_length)
+  if with_baselines:
+    summary['baselines'] = {
+        b: _trajectory_summary(baselines.baseline_poses(b, len(gt)), gt, snippet_length)
+        for b in baselines.POSE_BASELINES}
   if export_dir:
+    pred_c2w, gt_c2w = pose_metrics.chain_poses(pred), pose_metrics.chain_poses(gt)
     exports.write_tum(os.path.join(export_dir, f'{name}_pred.tum'), pred_c2w)
     exports.write_tum(os.path.join(export_dir, f'{name}_gt.tum'), gt_c2w)
     np.savez_compressed(os.path.join(export_dir, f'{name}_pred_poses.npz'),
                         data=pred.astype(np.float32))
     exports.plot_trajectory(os.path.join(export_dir, f'{name}.png'), pred_c2w, gt_c2w,
-                            title=f'{name}: ATE {res["ate_mean"]:.4f} ± {res["ate_std"]:.4f}',
+                            title=f'{name}: ATE {summary["ate_mean"]:.4f} ± '
+                            f'{summary["ate_std"]:.4f}',
                             units=units)
   return summary
 
 
 def format_pose(summary: dict[str, Any]) -> str:
-  return (f'ATE {summary["ate_mean"]:.4f} ± {summary["ate_std"]:.4f}  '
-          f'RE {summary["re_mean"]:.4f} ± {summary["re_std"]:.4f}  '
-          f'({summary["num_snippets"]} snippets)')
+  """One line of ATE / RE, then one per baseline."""
+  lines = [f'ATE {summary["ate_mean"]:.4f} ± {summary["ate_std"]:.4f}  '
+           f'RE {summary["re_mean"]:.4f} ± {summary["re_std"]:.4f}  '
+           f'({summary["num_snippets"]} snippets)']
+  lines += [f'  baseline {name}: ' + format_pose(res)
+            for name, res in summary.get('baselines', {}).items()]
+  return '\n'.join(lines)
 
 
-def format_depth(summary: dict[str, float]) -> str:
-  return '  '.join(f'{k} {summary[k]:.4f}' for k in depth_metrics.METRIC_NAMES)
+def format_depth(summary: dict[str, Any]) -> str:
+  """One line of the seven errors and the spread, then one per baseline."""
+  lines = ['  '.join([f'{k} {summary[k]:.4f}' for k in depth_metrics.METRIC_NAMES]
+                     + [f'{k} {summary[k]:.4f}' for k in ('spread_ratio',) if k in summary])]
+  lines += [f'  baseline {name}: ' + format_depth(res)
+            for name, res in summary.get('baselines', {}).items()]
+  return '\n'.join(lines)
 
 
 # ------------------------------------------------------------------------------------ datasets
@@ -173,8 +220,20 @@ def load_gt_depths(path: str, expected: int, split_path) -> np.ndarray:
   return gt
 
 
-def scared_depth(predictor: Predictor, config, *, export_dir: str | None = None,
-                 log: Callable[[str], None] = print) -> dict[str, float]:
+def _depth_protocol(predictor: Predictor, config, samples: Iterable[tuple[np.ndarray, np.ndarray]],
+                    gts: Iterable[np.ndarray], *, with_baselines: bool, export_dir: str | None,
+                    log: Callable[[str], None]) -> dict[str, Any]:
+  """A first pass over the ground truths alone (``gts``), then the method and the baselines."""
+  limits = {'min_depth': config.eval.min_depth, 'max_depth': config.eval.max_depth}
+  stats = baselines.ground_truth_stats(gts, **limits)
+  return evaluate_depth_stream(predictor, samples, stats, batch_size=config.eval.batch_size,
+                               with_baselines=with_baselines, export_dir=export_dir, log=log,
+                               **limits)
+
+
+def scared_depth(predictor: Predictor, config, *, with_baselines: bool = True,
+                 export_dir: str | None = None,
+                 log: Callable[[str], None] = print) -> dict[str, Any]:
   """SCARED (or synthetic) depth on ``config.data.test_split`` against the exported GT.
 
   The GT comes from ``config.data.gt_depths`` when set, else from the dataset's own depth
@@ -185,16 +244,17 @@ def scared_depth(predictor: Predictor, config, *, export_dir: str | None = None,
     depth_fn = _native_depth_fn(config)
   ds, split_path = scared_like_dataset(config, config.data.test_split, (0,), depth_fn=depth_fn)
   log(f'depth: {len(ds)} frames of {split_path}')
+  workers = config.data.num_workers
   if depth_fn is None:
     gt = load_gt_depths(config.data.gt_depths, len(ds), split_path)
+    gts = iter(gt)
     samples = ((s['frames'][0], gt[i]) for i, s in
-               enumerate(_prefetched(ds.load, len(ds), config.data.num_workers)))
+               enumerate(_prefetched(ds.load, len(ds), workers)))
   else:
-    samples = ((s['frames'][0], s['depth_gt']) for s in
-               _prefetched(ds.load, len(ds), config.data.num_workers))
-  return evaluate_depth_stream(predictor, samples, batch_size=config.eval.batch_size,
-                               min_depth=config.eval.min_depth, max_depth=config.eval.max_depth,
-                               export_dir=export_dir, log=log)
+    gts = _prefetched(lambda i: depth_fn(ds.lines[i]), len(ds), workers)
+    samples = ((s['frames'][0], s['depth_gt']) for s in _prefetched(ds.load, len(ds), workers))
+  return _depth_protocol(predictor, config, samples, gts, with_baselines=with_baselines,
+                         export_dir=export_dir, log=log)
 
 
 def _native_depth_fn(config):
@@ -235,7 +295,8 @@ def pose_sequences(config) -> tuple[int, ...]:
   return tuple(found)
 
 
-def scared_pose(predictor: Predictor, config, sequence: int, *, export_dir: str | None = None,
+def scared_pose(predictor: Predictor, config, sequence: int, *, with_baselines: bool = True,
+                export_dir: str | None = None,
                 log: Callable[[str], None] = print) -> dict[str, Any]:
   """Trajectory ``sequence`` of SCARED (1: dataset5/keyframe4, 2: dataset3/keyframe4) or of
   the synthetic set: ``test_files_sequence{k}.txt`` against ``gt_poses_sq{k}.npz``."""
@@ -250,7 +311,8 @@ def scared_pose(predictor: Predictor, config, sequence: int, *, export_dir: str 
   pred = predict_relative_poses(predictor, pairs, batch_size=config.eval.batch_size)
   log(f'pose: sequence {sequence}, {count} pairs in {time.perf_counter() - start:.1f} s')
   return score_trajectory(pred, gt, snippet_length=config.eval.snippet_length,
-                          export_dir=export_dir, name=f'{config.data.dataset}_sq{sequence}')
+                          with_baselines=with_baselines, export_dir=export_dir,
+                          name=f'{config.data.dataset}_sq{sequence}')
 
 
 # ------------------------------------------------------------------------------------ Hamlyn
@@ -279,6 +341,25 @@ def hamlyn_samples(root: str) -> list[tuple[str, pathlib.Path, pathlib.Path]]:
   return samples
 
 
+def _hamlyn_cropped(sequence: str, path: pathlib.Path) -> bool:
+  """Whether EndoDAC crops this sequence (numbered above 13)."""
+  try:
+    return int(sequence[-2:]) > 13
+  except ValueError:
+    raise ValueError(f'{path}: sequence folder {sequence!r} does not end in two digits') from None
+
+
+def load_hamlyn_depth(sequence: str, depth_path: pathlib.Path) -> np.ndarray:
+  """GT depth [h, w] mm at its native size, cropped to columns 180:590 in sequences > 13."""
+  import cv2
+  depth = cv2.imread(str(depth_path), cv2.IMREAD_UNCHANGED)
+  if depth is None or depth.ndim != 2:
+    raise ValueError(f'{depth_path}: cannot read a single-channel 16-bit depth PNG')
+  if _hamlyn_cropped(sequence, depth_path):
+    depth = depth[:, slice(*HAMLYN_CROP_COLUMNS)]
+  return depth.astype(np.float32)
+
+
 def load_hamlyn_sample(sequence: str, image_path: pathlib.Path, depth_path: pathlib.Path,
                        height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
   """(image [height, width, 3] in [0, 1], GT depth [h, w] mm) with the EndoDAC crop and resize.
@@ -287,35 +368,33 @@ def load_hamlyn_sample(sequence: str, image_path: pathlib.Path, depth_path: path
   LANCZOS (aspect not kept), the GT stays at its (cropped) native size.
   """
   from PIL import Image
-  import cv2
   image = Image.open(image_path).convert('RGB')
-  depth = cv2.imread(str(depth_path), cv2.IMREAD_UNCHANGED)
-  if depth is None or depth.ndim != 2:
-    raise ValueError(f'{depth_path}: cannot read a single-channel 16-bit depth PNG')
-  try:
-    number = int(sequence[-2:])
-  except ValueError:
-    raise ValueError(f'{image_path}: sequence folder {sequence!r} does not end in two digits') from None
-  if number > 13:
+  depth = load_hamlyn_depth(sequence, depth_path)
+  if _hamlyn_cropped(sequence, image_path):
     left, right = HAMLYN_CROP_COLUMNS
     image = image.crop((left, 0, right, image.height))
-    depth = depth[:, left:right]
   image = image.resize((width, height), Image.LANCZOS)
-  return np.asarray(image, np.float32) / 255.0, depth.astype(np.float32)
+  return np.asarray(image, np.float32) / 255.0, depth
 
 
-def hamlyn_depth(predictor: Predictor, config, *, export_dir: str | None = None,
-                 log: Callable[[str], None] = print) -> dict[str, float]:
+def hamlyn_depth(predictor: Predictor, config, *, with_baselines: bool = True,
+                 export_dir: str | None = None,
+                 log: Callable[[str], None] = print) -> dict[str, Any]:
   """Hamlyn zero-shot depth: all valid frames, frame-weighted mean (``datasets.md`` §1.6)."""
   samples = hamlyn_samples(config.data.root)
   log(f'depth: {len(samples)} Hamlyn frames under {config.data.root}')
+  workers = config.data.num_workers
 
   def load(i):
     return load_hamlyn_sample(*samples[i], config.data.height, config.data.width)
 
-  return evaluate_depth_stream(predictor, _prefetched(load, len(samples), config.data.num_workers),
-                               batch_size=config.eval.batch_size, min_depth=config.eval.min_depth,
-                               max_depth=config.eval.max_depth, export_dir=export_dir, log=log)
+  def load_gt(i):
+    sequence, _, depth_path = samples[i]
+    return load_hamlyn_depth(sequence, depth_path)
+
+  return _depth_protocol(predictor, config, _prefetched(load, len(samples), workers),
+                         _prefetched(load_gt, len(samples), workers),
+                         with_baselines=with_baselines, export_dir=export_dir, log=log)
 
 
 # ------------------------------------------------------------------------------------ StereoMIS
@@ -363,7 +442,8 @@ def stereomis_frames(sequence_dir: pathlib.Path, first: int, last: int, height: 
     capture.release()
 
 
-def stereomis_pose(predictor: Predictor, config, *, export_dir: str | None = None,
+def stereomis_pose(predictor: Predictor, config, *, with_baselines: bool = True,
+                   export_dir: str | None = None,
                    log: Callable[[str], None] = print) -> dict[str, Any]:
   """StereoMIS Table 3: snippet ATE of (frame n, frame n+1) pairs, plus the Sim(3) ATE-RMSE."""
   cfg = config.data.stereomis
@@ -383,5 +463,6 @@ def stereomis_pose(predictor: Predictor, config, *, export_dir: str | None = Non
   log(f'pose: StereoMIS {cfg.sequence} frames {cfg.first_frame}-{cfg.last_frame}, '
       f'{len(pred)} pairs in {time.perf_counter() - start:.1f} s')
   res = score_trajectory(pred, gt, snippet_length=config.eval.snippet_length,
-                         export_dir=export_dir, name=f'stereomis_{cfg.sequence}')
+                         with_baselines=with_baselines, export_dir=export_dir,
+                         name=f'stereomis_{cfg.sequence}')
   return {'sequence': cfg.sequence, **res}

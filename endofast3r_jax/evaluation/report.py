@@ -1,7 +1,10 @@
 """Results in the paper's Table 1 columns (markdown) and as JSON.
 
 A *row* is a flat dict: ``dataset``, ``method`` and any of the column keys below. Missing
-values print as ``-``, as in the paper. ``delta`` is δ < 1.25 (a1).
+values print as ``-``, as in the paper. ``delta`` is δ < 1.25 (a1). The sanity baselines of
+:mod:`baselines` are rows of their own (``baseline: ...``) next to the method; rows with a
+``spread_ratio`` also go to an image-dependence block, rows with an ``ate`` to a trajectory
+block.
 """
 
 from __future__ import annotations
@@ -46,6 +49,17 @@ PUBLISHED = (
 )
 
 
+DEPTH_BASELINE_LABELS = {
+    'constant': 'baseline: constant depth',
+    'mean_gt_inverse_depth': 'baseline: mean GT inverse depth (image-blind)',
+}
+POSE_BASELINE_LABELS = {
+    'identity': 'baseline: identity pose',
+    'constant_forward': 'baseline: constant forward motion',
+}
+SPREAD_KEYS = ('pred_spread', 'gt_spread', 'spread_ratio')
+
+
 def _cell(row: dict[str, Any], key: str, fmt: str) -> str:
   value = row.get(key)
   if value is None or (isinstance(value, float) and not np.isfinite(value)):
@@ -62,6 +76,14 @@ def table1_markdown(rows: Sequence[dict[str, Any]]) -> str:
     cells = [r.get('dataset', ''), r.get('method', '')]
     cells += [_cell(r, key, fmt) for key, _, fmt in COLUMNS]
     lines.append('| ' + ' | '.join(cells) + ' |')
+  spread = [r for r in rows if 'spread_ratio' in r]
+  if spread:
+    lines += ['', '| Dataset | Method | Spread (pred) | Spread (GT) | Spread ratio |',
+              '|---|---|---|---|---|']
+    for r in spread:
+      cells = [r.get('dataset', ''), r.get('method', '')]
+      cells += [_cell(r, key, '{:.3f}') for key in SPREAD_KEYS]
+      lines.append('| ' + ' | '.join(cells) + ' |')
   traj = [r for r in rows if 'ate' in r]
   if traj:
     lines += ['', '| Dataset | Method | ATE↓ | ATE std | RE | ATE-RMSE Sim(3) |',
@@ -73,34 +95,69 @@ def table1_markdown(rows: Sequence[dict[str, Any]]) -> str:
   return '\n'.join(lines) + '\n'
 
 
+def _depth_cells(res: dict[str, Any]) -> dict[str, Any]:
+  cells = {k: res.get(k) for k in ('abs_rel', 'sq_rel', 'rmse')}
+  cells['delta'] = res.get('a1')
+  cells.update({k: res[k] for k in SPREAD_KEYS if k in res})
+  return cells
+
+
+def _ate_cells(sequences: dict[str, Any], baseline: str | None = None) -> dict[str, float]:
+  """ATE-T1 / ATE-T2 of trajectories '1' and '2' (of a baseline, when named)."""
+  cells = {}
+  for seq, column in (('1', 'ate_t1'), ('2', 'ate_t2')):
+    res = sequences.get(seq)
+    if res is not None and baseline is not None:
+      res = res.get('baselines', {}).get(baseline)
+    if res is not None:
+      cells[column] = res['ate_mean']
+  return cells
+
+
+def _trajectory_cells(res: dict[str, Any]) -> dict[str, Any]:
+  return {'ate': res['ate_mean'], 'ate_std': res['ate_std'], 're': res['re_mean'],
+          'ate_rmse_sim3': res.get('ate_rmse_sim3')}
+
+
 def rows_from_results(results: dict[str, Any], method: str) -> list[dict[str, Any]]:
-  """Table rows from ``eval.py``'s nested results.
+  """Table rows from ``eval.py``'s nested results, each method row followed by its baselines.
 
   ``results['depth'][dataset]`` holds depth metrics, ``results['pose'][dataset][sequence]``
-  snippet-ATE results; ``total_m``, ``train_m`` and ``speed_ms`` go on every depth row.
-  Trajectories '1' and '2' (SCARED's, or the synthetic set's) fill ATE-T1 / ATE-T2; every
-  trajectory also gets a row of its own (mean, std, RE, Sim(3) ATE-RMSE).
+  snippet-ATE results, either with the baselines' results under ``baselines``; ``total_m``,
+  ``train_m`` and ``speed_ms`` go on every depth row of the method. Trajectories '1' and '2'
+  (SCARED's, or the synthetic set's) fill ATE-T1 / ATE-T2; every trajectory also gets rows of
+  its own (mean, std, RE, Sim(3) ATE-RMSE).
   """
   depth = results.get('depth', {})
   pose = results.get('pose', {})
   common = {k: results[k] for k in ('total_m', 'train_m', 'speed_ms') if k in results}
   rows = []
-  for dataset in dict.fromkeys([*depth, *(d for d in pose if d == 'SCARED')]):
+  numbered = [d for d, sequences in pose.items() if {'1', '2'} & set(sequences)]
+  for dataset in dict.fromkeys([*depth, *numbered]):
+    sequences = pose.get(dataset, {})
     row = {'dataset': dataset, 'method': method}
     if dataset in depth:
-      res = depth[dataset]
-      row.update({k: res.get(k) for k in ('abs_rel', 'sq_rel', 'rmse')}, delta=res.get('a1'),
-                 **common)
-    for seq, column in (('1', 'ate_t1'), ('2', 'ate_t2')):
-      if seq in pose.get(dataset, {}):
-        row[column] = pose[dataset][seq]['ate_mean']
-    rows.append(row)
+      row.update(_depth_cells(depth[dataset]), **common)
+    rows.append({**row, **_ate_cells(sequences)})
+    for name, res in depth.get(dataset, {}).get('baselines', {}).items():
+      rows.append({'dataset': dataset, 'method': DEPTH_BASELINE_LABELS[name], **_depth_cells(res)})
+    for name, label in POSE_BASELINE_LABELS.items():
+      cells = _ate_cells(sequences, name)
+      if cells:
+        rows.append({'dataset': dataset, 'method': label, **cells})
   for dataset, sequences in pose.items():
     for seq, res in sequences.items():
-      rows.append({'dataset': f'{dataset} {seq}', 'method': method, 'ate': res['ate_mean'],
-                   'ate_std': res['ate_std'], 're': res['re_mean'],
-                   'ate_rmse_sim3': res.get('ate_rmse_sim3')})
+      rows.append({'dataset': f'{dataset} {seq}', 'method': method, **_trajectory_cells(res)})
+      for name, base in res.get('baselines', {}).items():
+        rows.append({'dataset': f'{dataset} {seq}', 'method': POSE_BASELINE_LABELS[name],
+                     **_trajectory_cells(base)})
   return rows
+
+
+def group_by_dataset(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+  """``rows`` reordered so that each dataset's rows are together, in first-appearance order."""
+  order = {d: i for i, d in enumerate(dict.fromkeys(r.get('dataset', '') for r in rows))}
+  return sorted(rows, key=lambda r: order[r.get('dataset', '')])
 
 
 def _jsonable(x: Any) -> Any:

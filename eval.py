@@ -27,11 +27,14 @@ from __future__ import annotations
 
 import copy
 import os
-import sys
 
 from absl import app
 from absl import flags
 from ml_collections import config_flags
+
+from endofast3r_jax import cli
+from endofast3r_jax import compile_cache
+from endofast3r_jax import preflight
 
 _CONFIG = config_flags.DEFINE_config_file('config', None, 'Config file (configs/*.py).',
                                           lock_config=False)
@@ -210,10 +213,29 @@ def main(argv: list[str]) -> None:
   if len(argv) == 2:
     pose_command()
     return
-  if _CONFIG.value is None:
+  config = _CONFIG.value
+  if config is None:
     raise app.UsageError('--config is required (e.g. configs/scared.py)')
-  run(_CONFIG.value)
+  preflight.require(_preflight_problems(config))
+  compile_cache.enable(config.compile_cache_dir)
+  run(config)
+
+
+def _preflight_problems(config) -> list[str]:
+  """Every file that the flags and the config name, checked before any model is built."""
+  checkpoints = {'dav2': _DAV2, 'reloc3r': _RELOC3R}
+  if _ZERO_SHOT.value:
+    flag = checkpoints[_ZERO_SHOT.value]
+    problems = preflight.file_problems(f'--{flag.name}', flag.value)
+  else:
+    problems = (preflight.run_problems('--checkpoint', _CHECKPOINT.value)
+                if _CHECKPOINT.value else [])
+    problems += [p for flag in checkpoints.values() if flag.value
+                 for p in preflight.file_problems(f'--{flag.name}', flag.value)]
+  return problems + preflight.eval_problems(
+      config, depth=_ZERO_SHOT.value != 'reloc3r', pose=_ZERO_SHOT.value != 'dav2',
+      hamlyn_root=_HAMLYN.value, stereomis_root=_STEREOMIS.value)
 
 
 if __name__ == '__main__':
-  sys.exit(app.run(main))
+  cli.run(main)

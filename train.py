@@ -10,17 +10,23 @@ local accelerators (data-parallel over a ``data`` mesh) or many hosts
 
 The workdir receives ``checkpoints/`` (orbax), ``metrics.csv``, ``tensorboard/`` and
 ``images/``. A run restarted on the same workdir resumes from its latest checkpoint.
+
+Before anything is built or written, the data root, the splits' first and last samples and
+every checkpoint path are checked; a problem is one message and exit status 1 (``--debug``:
+with the traceback). ``--verbose`` shows orbax's and JAX's logs.
 """
 
 from __future__ import annotations
 
 import json
-import logging
-import sys
 
 from absl import app
 from absl import flags
 from ml_collections import config_flags
+
+from endofast3r_jax import cli
+from endofast3r_jax import compile_cache
+from endofast3r_jax import preflight
 
 _CONFIG = config_flags.DEFINE_config_file(
     'config', None, 'Python config file (e.g. configs/scared.py); override fields with '
@@ -56,13 +62,12 @@ def main(argv) -> None:
   config = _CONFIG.value
   if config is None:
     raise app.UsageError('--config is required, e.g. --config configs/demo.py')
-  logging.basicConfig(level=logging.INFO, format='%(asctime)s %(levelname)s %(message)s',
-                      stream=sys.stderr, force=True)
-  # orbax logs every manager option at INFO, and warns on each save without validation
-  # metrics (by design here: periodic saves carry none).
-  absl_logger = logging.getLogger('absl')
-  absl_logger.setLevel(logging.WARNING)
-  absl_logger.addFilter(lambda record: 'tracked_metric' not in record.getMessage())
+  workdir = _WORKDIR.value or config.workdir
+  if not (workdir or _SUMMARY.value):
+    raise app.UsageError('--workdir (or --config.workdir) is required')
+  if not _SUMMARY.value:
+    preflight.require(preflight.train_problems(config))
+  compile_cache.enable(config.compile_cache_dir)
   # pylint: disable=g-import-not-at-top
   from endofast3r_jax.training import loop
   # pylint: enable=g-import-not-at-top
@@ -70,12 +75,9 @@ def main(argv) -> None:
   if _SUMMARY.value:
     _summary(config)
     return
-  workdir = _WORKDIR.value or config.workdir
-  if not workdir:
-    raise app.UsageError('--workdir (or --config.workdir) is required')
   summary = loop.train_and_evaluate(config, workdir, resume=_RESUME.value)
   print(summary.format())
 
 
 if __name__ == '__main__':
-  app.run(main)
+  cli.run(main)

@@ -5,6 +5,8 @@ Override any field on the command line: ``--config.optim.learning_rate=3e-5``.
 
 import ml_collections
 
+from endofast3r_jax import compile_cache
+
 DEPTH_RANKS = (14, 14, 12, 12, 10, 10, 8, 8, 8, 8, 8, 8)
 POSE_ENCODER_RANKS = (20, 20, 20, 18, 18, 18, 18, 18, 16, 16, 16, 16,
                       14, 14, 12, 12, 10, 10, 8, 8, 8, 8, 8, 8)
@@ -35,6 +37,9 @@ def get_config() -> ml_collections.ConfigDict:
   c = ml_collections.ConfigDict()
   c.seed = 1234
   c.workdir = ''
+  # JAX's persistent compilation cache (train.py, eval.py, predict): a second run with the
+  # same shapes loads its compiled programs instead of compiling them. '' turns it off.
+  c.compile_cache_dir = compile_cache.DEFAULT_DIR
 
   # ---------------------------------------------------------------- data
   c.data = ml_collections.ConfigDict()
@@ -69,13 +74,17 @@ def get_config() -> ml_collections.ConfigDict:
 
   # ---------------------------------------------------------------- model
   c.model = ml_collections.ConfigDict()
+  # False: a run refuses to start while a checkpoint path below is empty (the method needs
+  # the pretrained weights). True: an empty path starts that network from random weights.
+  c.model.allow_random_init = False
   c.model.depth = ml_collections.ConfigDict({
       'variant': 'vits',  # vits | vitb | vitl (DINOv2 backbone of Depth Anything V2)
       'head': 'endofast3r',  # endofast3r (multi-scale sigmoid) | relative (zero-shot DA V2)
       # hf: transformers' DINOv2 interpolation (explicit size, what Endo-FASt3r runs);
       # original: the Depth-Anything-V2 repository's scale_factor=(n+0.1)/37 rule.
       'pos_embed_interpolation': 'hf',
-      'checkpoint': '',  # HF safetensors or depth_anything_v2_vits.pth; '' = random init
+      # HF safetensors or depth_anything_v2_vits.pth; '' = random init (model.allow_random_init)
+      'checkpoint': '',
       'min_depth': 0.1,
       'max_depth': 150.0,
       # Test-only overrides of the variant's sizes (None = the variant's real size).
@@ -85,7 +94,7 @@ def get_config() -> ml_collections.ConfigDict:
   })
   c.model.pose = ml_collections.ConfigDict({
       'head': 'reloc3rx',  # reloc3rx (axis-angle, the paper) | reloc3r (9-D + SVD)
-      'checkpoint': '',  # Reloc3r-512.pth or model.safetensors; '' = random init
+      'checkpoint': '',  # Reloc3r-512.pth or model.safetensors; '' as the depth checkpoint
       'image_height': 400,  # Reloc3r input after resize to 512 wide and centre crop
       'image_width': 512,
       'enc_width': 1024, 'enc_depth': 24, 'enc_heads': 16,
@@ -99,7 +108,7 @@ def get_config() -> ml_collections.ConfigDict:
       'adapter_decoder': adapter_config('domora', POSE_DECODER_RANKS),
   })
   c.model.flow = ml_collections.ConfigDict({
-      # AF-SfMLearner Model_trained_end_to_end/*.pth; '' = random init (ImageNet-free).
+      # AF-SfMLearner Model_trained_end_to_end/*.pth; '' as the depth checkpoint.
       'position_encoder_checkpoint': '',
       'position_checkpoint': '',
       'transform_encoder_checkpoint': '',
@@ -130,10 +139,10 @@ def get_config() -> ml_collections.ConfigDict:
       'flow_smoothness_weight': 1e-3,
       'occlusion_threshold': 0.95,
       'num_scales': 4,
-      # Optical-flow warp (SpatialTransformer): True = AF-SfMLearner's intent (coordinates
-      # normalised by size - 1, zero flow = identity); False = what the released code does under
-      # PyTorch >= 1.3 (grid_sample's default). docs/objective.md.
-      'flow_align_corners': True,
+      # Optical-flow warp (SpatialTransformer): False = what the released code does under
+      # PyTorch >= 1.3 (grid_sample's default); True = AF-SfMLearner's intent (coordinates
+      # normalised by size - 1, zero flow = identity). docs/objective.md.
+      'flow_align_corners': False,
       # Pose-network inputs. 'reference': Reloc3rX(view1 = source f, view2 = target) for every
       # source, used as is (Endo-FASt3r). 'temporal': Monodepth2's order, the earlier frame
       # first and the result inverted for sources after the target, so one forward motion has

@@ -22,6 +22,7 @@ def get_config():
   config.data.height = 128
   config.data.width = 160
   config.data.num_workers = 2
+  config.model.allow_random_init = True
 
   depth = config.model.depth
   depth.width, depth.depth, depth.num_heads = 96, 4, 3

@@ -6,9 +6,12 @@
         --config.model.pose.checkpoint=/weights/Reloc3r-512.pth \
         --config.model.flow.position_encoder_checkpoint=/weights/af/position_encoder.pth ...
 
-The paper: batch 4, 10 epochs, Adam 1e-4 decayed x0.1 every 10 epochs, clipping 1.0. The
-released reference code (options.py) instead trains 20 epochs at batch 12; reproduce it with
-``--config.optim.batch_size=12 --config.optim.epochs=20``.
+The paper: batch 4, 10 epochs, Adam 1e-4 decayed x0.1 every 10 epochs, clipping 1.0. Within
+10 epochs that step decay never fires: the learning rate stays 1e-4 for the whole run. The
+released reference code (options.py) trains 20 epochs at batch 12, so its decay fires at epoch
+10: configs/scared_released.py.
+
+It refuses to start until every checkpoint path above is given (model.allow_random_init).
 """
 
 from configs import default

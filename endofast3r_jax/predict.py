@@ -15,7 +15,9 @@ Writes to ``--out``:
 * ``trajectory.png``: views of the trajectory.
 
 It prints the latency per frame of the depth and pose networks (after one compiling call).
-Without ``--config`` the config saved with the checkpoint is used.
+Without ``--config`` the config saved with the checkpoint is used, its
+``compile_cache_dir`` included. A missing checkpoint or frame source is one message and exit
+status 1 (``--debug``: with the traceback); ``--verbose`` shows orbax's and JAX's logs.
 """
 
 from __future__ import annotations
@@ -23,7 +25,6 @@ from __future__ import annotations
 import functools
 import os
 import pathlib
-import sys
 import time
 from typing import Iterator
 
@@ -36,6 +37,10 @@ import ml_collections
 import numpy as np
 from ml_collections import config_flags
 
+from endofast3r_jax import cli
+from endofast3r_jax import compile_cache
+from endofast3r_jax import preflight
+from endofast3r_jax.data.errors import DataError
 from endofast3r_jax.evaluation import depth_metrics
 from endofast3r_jax.evaluation import exports
 from endofast3r_jax.evaluation import pose_metrics
@@ -60,7 +65,7 @@ _PLY_EVERY = flags.DEFINE_integer('ply_every', 5, 'Fuse every n-th frame into th
 def frame_paths(folder: str) -> list[pathlib.Path]:
   paths = sorted(p for p in pathlib.Path(folder).iterdir() if p.suffix.lower() in IMAGE_EXTS)
   if not paths:
-    raise FileNotFoundError(f'{folder}: no image files ({", ".join(IMAGE_EXTS)})')
+    raise DataError(f'{folder}: no image files ({", ".join(IMAGE_EXTS)})')
   return paths
 
 
@@ -78,7 +83,7 @@ def read_frames(source: str, height: int, width: int, *, stride: int = 1,
     return
   capture = cv2.VideoCapture(source)
   if not capture.isOpened():
-    raise FileNotFoundError(f'{source}: neither a folder nor a video that OpenCV can open')
+    raise DataError(f'{source}: neither a folder nor a video that OpenCV can open')
   try:
     index = 0
     while max_frames is None or count < max_frames:
@@ -93,7 +98,7 @@ def read_frames(source: str, height: int, width: int, *, stride: int = 1,
   finally:
     capture.release()
   if count == 0:
-    raise ValueError(f'{source}: the video has no frames')
+    raise DataError(f'{source}: the video has no frames')
 
 
 # ------------------------------------------------------------------------------------ model
@@ -135,7 +140,7 @@ def predict(config, model, variables, frames: list[np.ndarray], out_dir: str, *,
   from endofast3r_jax import objective
   from endofast3r_jax.data import scared
   if len(frames) < 2:
-    raise ValueError(f'need at least 2 frames for a trajectory, got {len(frames)}')
+    raise DataError(f'need at least 2 frames for a trajectory, got {len(frames)}')
   depth_fn = jax.jit(functools.partial(objective.predict_depth, model=model))
   pose_fn = jax.jit(functools.partial(objective.predict_pose, model=model))
   timer = Timer()
@@ -190,7 +195,13 @@ def main(argv: list[str]) -> None:
     if not flag.value:
       raise app.UsageError(f'--{flag.name} is required')
   from endofast3r_jax.evaluation import predictors
+  problems = preflight.run_problems('--checkpoint', _CHECKPOINT.value)
+  if not os.path.exists(_FRAMES.value):
+    problems.append(f'--frames: {_FRAMES.value} does not exist')
+  preflight.require(problems)
   config = _config(_CHECKPOINT.value)
+  # A run saved before config.compile_cache_dir existed gets the default.
+  compile_cache.enable(config.get('compile_cache_dir', compile_cache.DEFAULT_DIR))
   step = _STEP.value
   step = int(step) if step is not None and step.isdigit() else step
   model, variables, built = predictors.load_trained(config, _CHECKPOINT.value, step,
@@ -202,4 +213,4 @@ def main(argv: list[str]) -> None:
 
 
 if __name__ == '__main__':
-  sys.exit(app.run(main))
+  cli.run(main)

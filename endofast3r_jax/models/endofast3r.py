@@ -24,6 +24,7 @@ import numpy as np
 
 from flax import traverse_util
 
+from endofast3r_jax import preflight
 from endofast3r_jax.models import depth_anything, reloc3r
 from endofast3r_jax.models.flow import FlowNet, flow_net_from_config
 from endofast3r_jax.weights import af_sfmlearner, common
@@ -123,9 +124,12 @@ def _replace(variables: dict, network: str, loaded: dict) -> dict:
 def load_pretrained(variables: dict, model_config: ml_collections.ConfigDict) -> dict:
   """Fill ``variables`` from the checkpoint paths of ``config.model``.
 
-  Empty paths keep the random initialisation with a loud warning, as a run without its
-  pretrained weights is not an Endo-FASt3r run.
+  A path that is not a file, or an empty one without ``model.allow_random_init``, raises a
+  ConfigError naming the field (``preflight.checkpoint_problems``): a run without its
+  pretrained weights is not an Endo-FASt3r run. With the opt-in, a network whose path is
+  empty keeps its random initialisation, with a warning.
   """
+  preflight.require(preflight.checkpoint_problems(model_config))
   depth_path = model_config.depth.checkpoint
   if depth_path:
     variables = _replace(variables, 'depth', {'params': _load_depth(
@@ -141,15 +145,12 @@ def load_pretrained(variables: dict, model_config: ml_collections.ConfigDict) ->
   for network, prefix in (('optical_flow', 'position'), ('appearance_flow', 'transform')):
     encoder_path = flow_cfg[f'{prefix}_encoder_checkpoint']
     decoder_path = flow_cfg[f'{prefix}_checkpoint']
-    if encoder_path and decoder_path:
+    if encoder_path:  # the decoder's path too: checkpoint_problems refuses one of the two
       template = {'params': variables['params'][network],
                   'batch_stats': variables['batch_stats'][network]}
       template = jax.tree_util.tree_map(np.asarray, template)
       variables = _replace(variables, network, af_sfmlearner.fill_flow_net(
           template, encoder_path, decoder_path, network))
-    elif encoder_path or decoder_path:
-      raise ValueError(f'model.flow: give both {prefix}_encoder_checkpoint and '
-                       f'{prefix}_checkpoint, or neither (got {encoder_path!r}, {decoder_path!r})')
     else:
       log.warning('model.flow.%s_encoder_checkpoint / %s_checkpoint are empty: the %s network '
                   'starts from RANDOM weights', prefix, prefix, network)

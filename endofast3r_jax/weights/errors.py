@@ -1,7 +1,9 @@
 """Errors raised while reading or matching checkpoints. Each message names the file and key."""
 
+from endofast3r_jax.errors import UserError
 
-class CheckpointError(ValueError):
+
+class CheckpointError(UserError):
   """A checkpoint cannot be read, or does not match the model it is loaded into."""
 
 

@@ -1,0 +1,190 @@
+"""Guardrails of the entry points: checks before anything is built, user errors as one message,
+quiet logs, and the persistent compilation cache (train.py, eval.py, predict)."""
+
+import importlib
+import logging
+import os
+import pathlib
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import optax
+import pytest
+
+from configs import demo
+from configs import scared
+from endofast3r_jax import compile_cache
+from endofast3r_jax import preflight
+from endofast3r_jax.errors import ConfigError
+from endofast3r_jax.models import endofast3r
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+ALL_EMPTY = ('model.depth.checkpoint, model.pose.checkpoint, model.flow.position_encoder_checkpoint, '
+             'model.flow.position_checkpoint, model.flow.transform_encoder_checkpoint, '
+             'model.flow.transform_checkpoint are empty: ')
+
+
+def _run(*args: str, **env: str | None) -> subprocess.CompletedProcess:
+  """``python *args`` in the repository; ``env`` entries set (or, with None, unset) variables."""
+  merged = {**os.environ, 'JAX_PLATFORMS': 'cpu', **env}
+  return subprocess.run([sys.executable, *args], cwd=REPO, capture_output=True, text=True,
+                        timeout=300, env={k: v for k, v in merged.items() if v is not None})
+
+
+@pytest.mark.parametrize('name', ['scared', 'scared_released', 'hamlyn', 'stereomis',
+                                  'ablations.domora', 'ablations.dora', 'ablations.mora',
+                                  'ablations.vector_lora'])
+def test_configs_for_the_official_weights_refuse_empty_checkpoints(name):
+  config = importlib.import_module(f'configs.{name}').get_config()
+  [problem] = preflight.checkpoint_problems(config.model)
+  assert problem.startswith(ALL_EMPTY) and '--config.model.allow_random_init=True' in problem
+  config.model.allow_random_init = True
+  assert preflight.checkpoint_problems(config.model) == []
+
+
+def test_the_demo_opts_in_to_random_init():
+  assert preflight.checkpoint_problems(demo.get_config().model) == []
+
+
+def test_load_pretrained_refuses_random_init_unless_opted_in(caplog):
+  variables = {'params': {n: {'kernel': np.ones(2)} for n in endofast3r.NETWORKS},
+               'batch_stats': {'optical_flow': {}, 'appearance_flow': {}}}
+  config = scared.get_config()
+  with pytest.raises(ConfigError, match=r'^model\.depth\.checkpoint, model\.pose\.checkpoint'):
+    endofast3r.load_pretrained(variables, config.model)
+  config.model.allow_random_init = True
+  with caplog.at_level(logging.WARNING):
+    assert endofast3r.load_pretrained(variables, config.model) is variables
+  assert sum('starts from RANDOM weights' in r.getMessage() for r in caplog.records) == 4
+
+
+def test_a_given_checkpoint_must_exist_and_flow_paths_come_in_pairs(tmp_path):
+  config = demo.get_config()
+  missing = tmp_path / 'Reloc3r-512.pth'
+  decoder = tmp_path / 'position.pth'
+  decoder.write_bytes(b'')
+  config.model.pose.checkpoint = str(missing)
+  config.model.flow.position_checkpoint = str(decoder)
+  assert preflight.checkpoint_problems(config.model) == [
+      f'model.pose.checkpoint: {missing} is not a file',
+      f"model.flow: give both position_encoder_checkpoint and position_checkpoint, or neither "
+      f"(got '', '{decoder}')"]
+
+
+def test_the_train_splits_first_and_last_samples_are_checked(tmp_path):
+  config = scared.get_config()
+  config.data.root = str(tmp_path)
+  split = REPO / 'endofast3r_jax' / 'data' / 'splits' / 'endovis'
+  first_image = tmp_path / 'dataset2' / 'keyframe2' / 'image_02' / 'data' / '0000000626.png'
+  val_image = tmp_path / 'dataset2' / 'keyframe3' / 'image_02' / 'data' / '0000000002.png'
+  problems = preflight.train_problems(config)
+  assert problems[:2] == [
+      f'{first_image}: image file not found (split line {split / "train_files.txt"}:1)',
+      f'{val_image}: image file not found (split line {split / "val_files.txt"}:1)']
+  assert problems[2].startswith(ALL_EMPTY)
+
+
+def test_train_refuses_the_scared_config_without_checkpoints_and_writes_nothing(tmp_path):
+  workdir = tmp_path / 'run'
+  proc = _run('train.py', '--config', 'configs/scared.py', f'--workdir={workdir}')
+  assert proc.returncode == 1
+  assert proc.stderr.splitlines() == [
+      'error: data.root is empty: pass --config.data.root=PATH (the layouts: docs/data.md)',
+      'error: ' + preflight.checkpoint_problems(scared.get_config().model)[0]]
+  assert not workdir.exists()
+
+
+def test_a_bogus_data_root_is_one_message_and_debug_shows_the_traceback(tmp_path):
+  root = tmp_path / 'SCARED'
+  args = ('train.py', '--config', 'configs/scared.py', f'--workdir={tmp_path / "run"}',
+          f'--config.data.root={root}', '--config.model.allow_random_init=True')
+  proc = _run(*args)
+  assert proc.returncode == 1
+  assert proc.stderr.splitlines() == [f'error: data.root: {root} is not a folder']
+  debug = _run(*args, '--debug')
+  assert debug.returncode == 1
+  assert 'Traceback (most recent call last)' in debug.stderr
+  assert f'endofast3r_jax.errors.ConfigError: data.root: {root} is not a folder' in debug.stderr
+  assert not (tmp_path / 'run').exists()
+
+
+def test_eval_and_predict_check_their_inputs_first(tmp_path):
+  run = tmp_path / 'run'
+  (run / 'checkpoints' / '40').mkdir(parents=True)
+  proc = _run('eval.py', '--config', 'configs/scared.py', f'--checkpoint={run}')
+  assert proc.returncode == 1
+  assert proc.stderr.splitlines() == [
+      'error: data.root is empty: pass --config.data.root=PATH (the layouts: docs/data.md)']
+  empty = tmp_path / 'empty'
+  empty.mkdir()
+  proc = _run('-m', 'endofast3r_jax.predict', f'--checkpoint={empty}',
+              f'--frames={tmp_path / "video.mp4"}', f'--out={tmp_path / "out"}')
+  assert proc.returncode == 1
+  assert proc.stderr.splitlines() == [f'error: --checkpoint: no checkpoint in {empty}',
+                                      f'error: --frames: {tmp_path / "video.mp4"} does not exist']
+
+
+RESTORE = """
+from endofast3r_jax import cli
+from endofast3r_jax.training import checkpoint
+cli.run(lambda argv: print(sorted(checkpoint.restore_params(argv[1])['params'])))
+"""
+
+
+def test_orbax_logs_only_with_verbose(tmp_path):
+  from endofast3r_jax.training import checkpoint
+  from endofast3r_jax.training import state
+  variables = {'params': {'depth': {'kernel': jax.numpy.ones(3)}}, 'batch_stats': {}}
+  ckpt = checkpoint.Checkpointer(str(tmp_path), keep=1, best_metric='abs_rel', async_save=False)
+  ckpt.save(state.create(variables, {'main': optax.sgd(1e-3)}, jax.random.PRNGKey(0)),
+            data_position={'step': 0}, config_json={})
+  ckpt.close()
+  quiet = _run('-c', RESTORE, str(tmp_path))
+  assert quiet.returncode == 0 and quiet.stdout == "['depth']\n"
+  assert quiet.stderr == ''
+  verbose = _run('-c', RESTORE, '--verbose', str(tmp_path))
+  assert verbose.stdout == "['depth']\n"
+  assert 'Restoring checkpoint from' in verbose.stderr and 'read only' in verbose.stderr
+
+
+CACHED = """
+import sys
+import jax
+import jax.numpy as jnp
+from configs import demo
+from endofast3r_jax import compile_cache
+config = demo.get_config()
+config.compile_cache_dir = sys.argv[1]
+print(compile_cache.enable(config.compile_cache_dir))
+
+def unrolled(x):  # compiles for well over compile_cache.MIN_COMPILE_TIME_SECS
+  for i in range(30):
+    x = jnp.sin(x @ x.T) + i
+  return x
+
+jax.jit(unrolled)(jnp.ones((8, 8))).block_until_ready()
+print(jax.config.jax_compilation_cache_dir)
+"""
+
+
+def test_compile_cache_dir_takes_effect(tmp_path):
+  cache = tmp_path / 'jax_cache'
+  env = {'HOME': str(tmp_path), compile_cache.ENV_VAR: None}
+  first = _run('-c', CACHED, '~/jax_cache', **env)
+  assert first.returncode == 0, first.stderr[-2000:]
+  assert first.stdout.splitlines() == [str(cache)] * 2
+  assert any(p.name.startswith('jit_unrolled') for p in cache.iterdir())
+  second = _run('-c', CACHED, '~/jax_cache', **env, JAX_LOG_COMPILES='1')
+  assert "Persistent compilation cache hit for 'jit_unrolled'" in second.stderr
+  off = _run('-c', CACHED, '', **env)
+  assert off.stdout.splitlines() == ['None', 'None']
+
+
+def test_jax_compilation_cache_dir_wins_over_the_config(tmp_path):
+  """What keeps the entry points that the tests start out of the user's cache (conftest)."""
+  own = tmp_path / 'own'
+  proc = _run('-c', CACHED, str(tmp_path / 'config'), **{compile_cache.ENV_VAR: str(own)})
+  assert proc.stdout.splitlines() == [str(own)] * 2
+  assert not (tmp_path / 'config').exists()

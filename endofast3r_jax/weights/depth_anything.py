@@ -302,3 +302,32 @@ def load_depth_anything_v2(path: str | Path, head: str = 'relative', *,
                           shapes['params'])
   params = fill_depth_params(template, state_dict, path)
   return model, {'params': jax.tree.map(jnp.asarray, params)}
+
+
+def _to_torch_layout(kind: str, array: np.ndarray) -> np.ndarray:
+  """The inverse of ``_convert``: a Flax leaf in the checkpoint's torch layout."""
+  array = np.asarray(array)
+  if kind == 'linear':
+    return np.ascontiguousarray(array.T)
+  if kind == 'conv':
+    return np.ascontiguousarray(array.transpose(3, 2, 0, 1))
+  if kind == 'conv_transpose':
+    return np.ascontiguousarray(array.transpose(2, 3, 0, 1))
+  return array
+
+
+def depth_anything_state_dict(params: Mapping[str, Any]) -> dict[str, np.ndarray]:
+  """``DepthAnythingV2`` params -> a state dict in the HF hub naming (the importer's inverse).
+
+  Adapter leaves have no place in an official file and are refused; export a plain model.
+  """
+  state = {}
+  for path, value in traverse_util.flatten_dict(dict(params), sep='/').items():
+    for rule in _RULES['hf']:
+      fields = rule.match_flax(path)
+      if fields is not None:
+        state[rule.torch.format(**fields)] = _to_torch_layout(rule.kind, value)
+        break
+    else:
+      raise CheckpointError(f'{path}: no Depth Anything V2 checkpoint key for this parameter')
+  return state

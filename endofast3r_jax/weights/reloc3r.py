@@ -145,3 +145,31 @@ def reloc3r_variables_from_state_dict(model: Reloc3r, sd: Mapping[str, np.ndarra
   params = common.fill_params(traverse_util.unflatten_dict(template, sep='/'), converted, source,
                               allow_missing=fresh_leaves.keys())
   return {'params': jax.tree.map(jnp.asarray, params)}
+
+
+_FLAX_LIST_INDEX = re.compile(r'(enc_blocks|dec_blocks|res_conv|more_mlps)_(\d+)(?=/|$)')
+
+
+def torch_name(path: str) -> str:
+  """The Reloc3r checkpoint key of a flat Flax path (the inverse of :func:`flax_name`)."""
+  module, _, leaf = path.rpartition('/')
+  if module == 'head' or module.startswith('head/'):
+    module = 'pose_head' + module[len('head'):]
+  module = _FLAX_LIST_INDEX.sub(r'\1.\2', module).replace('/', '.')
+  return f'{module}.{"weight" if leaf in ("kernel", "scale") else leaf}'
+
+
+def reloc3r_state_dict(params: Mapping[str, Any]) -> dict[str, np.ndarray]:
+  """Reloc3r params -> a state dict in Reloc3r's naming and torch layouts (``Reloc3r-512.pth``).
+
+  Adapter leaves have no place in an official file and are refused; export a plain model.
+  """
+  state = {}
+  for path, value in traverse_util.flatten_dict(dict(params), sep='/').items():
+    if '/adapter/' in path:
+      raise CheckpointError(f'{path}: adapters are not part of a Reloc3r checkpoint')
+    value = np.asarray(value)
+    if path.endswith('/kernel'):
+      value = value.transpose(3, 2, 0, 1) if value.ndim == 4 else value.T
+    state[torch_name(path)] = np.ascontiguousarray(value)
+  return state

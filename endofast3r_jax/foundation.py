@@ -1,0 +1,349 @@
+"""Mini foundation models for the embedded demo: supervised pretraining, official file formats.
+
+Endo-FASt3r adapts two foundation models that were trained, with supervision, on data other
+than surgery: Depth Anything V2 (relative depth) and Reloc3r (relative pose). The demo mirrors
+that at reduced size (docs/training.md, "The embedded demo"):
+
+1. ``python -m endofast3r_jax.data.synthetic --domain foundation`` renders the pretraining
+   domain (other textures, lighting and fields of view than the endoscope domain);
+2. this module trains, with the ground truth, a small Depth Anything V2 (``relative`` head,
+   scale-invariant disparity loss, ImageNet-normalised input as DA V2's own
+   preprocessing) and a small Reloc3r (its 9-D + SVD head, rotation and translation-direction
+   losses, images in [-1, 1]) of ``configs/demo.py``'s sizes;
+3. it writes them in the official formats, read back by the same importers as the real
+   weights: ``depth_anything_v2_mini.safetensors`` in the HF hub naming and
+   ``reloc3r_mini.safetensors`` in Reloc3r's ``.pth`` naming.
+
+    python -m endofast3r_jax.foundation --config configs/demo.py --data data/foundation \\
+        --out endofast3r_jax/data/foundation
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib.util
+import json
+import pathlib
+import sys
+import time
+from typing import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from endofast3r_jax.data import augment
+from endofast3r_jax.data import images
+from endofast3r_jax.data import scared
+from endofast3r_jax.data import splits as splits_lib
+from endofast3r_jax.data import synthetic
+from endofast3r_jax.evaluation import depth_metrics
+from endofast3r_jax.models import depth_anything
+from endofast3r_jax.models import reloc3r
+from endofast3r_jax.weights import depth_anything as da_weights
+from endofast3r_jax.weights import reloc3r as reloc3r_weights
+
+DEPTH_FILE = 'depth_anything_v2_mini.safetensors'
+POSE_FILE = 'reloc3r_mini.safetensors'
+RECORD_FILE = 'foundation.json'
+MAX_GAP = 6  # frames between the two views of a pose pair
+
+
+@dataclasses.dataclass(frozen=True)
+class Sequence_:
+  """One rendered sequence: frames [N, H, W, 3] in [0, 1], depth [N, H, W] mm, poses [N, 4, 4]."""
+  frames: np.ndarray
+  depth: np.ndarray
+  cam_to_world: np.ndarray
+
+
+def load_sequences(root: str | pathlib.Path, role: str, height: int,
+                   width: int) -> list[Sequence_]:
+  """Every frame of the sequences that a synthetic set's ``role`` split names."""
+  root = pathlib.Path(root)
+  lines = splits_lib.read_split(root / 'splits' / f'{role}_files.txt')
+  folders = list(dict.fromkeys(line.folder for line in lines))
+  out = []
+  for folder in folders:
+    poses = np.load(synthetic.poses_path(root, folder))['cam_to_world']
+    frames, depths = [], []
+    for n in range(1, len(poses) + 1):
+      line = splits_lib.SplitLine(folder, n, 'l')
+      frame, _ = images.load_frame(scared.image_path(root, folder, n), height, width)
+      frames.append(frame)
+      depths.append(synthetic.read_depth(root, line))
+    out.append(Sequence_(np.stack(frames), np.stack(depths), poses.astype(np.float64)))
+  return out
+
+
+# ---------------------------------------------------------------- losses
+
+def scale_invariant_disparity_loss(pred: jnp.ndarray, depth: jnp.ndarray) -> jnp.ndarray:
+  """Scale-invariant L1 on disparity, the relative-depth loss of the foundation model.
+
+  pred [B, H, W] disparity, depth [B, H, W] mm (0 = invalid). Each image's prediction is scaled
+  to the GT inverse depth by least squares on its valid pixels, then both are divided by the
+  GT's mean. No shift is fitted (MiDaS fits one): the evaluation protocol turns disparity into
+  depth by 1/d and median scaling, which is right only for a disparity without a shift.
+  """
+  valid = (depth > 0).astype(pred.dtype)
+  target = jnp.where(depth > 0, 1.0 / jnp.maximum(depth, 1e-6), 0.0)
+  n = jnp.maximum(valid.sum((1, 2)), 1.0)
+  mean = lambda x: (x * valid).sum((1, 2)) / n
+  scale = mean(pred * target) / jnp.maximum(mean(pred * pred), 1e-12)
+  aligned = scale[:, None, None] * pred
+  norm = jnp.maximum(mean(target), 1e-12)[:, None, None]
+  return jnp.mean(mean(jnp.abs(aligned - target) / norm))
+
+
+def pose_loss(pred: jnp.ndarray, gt: jnp.ndarray) -> jnp.ndarray:
+  """Chordal rotation distance + distance of the unit translation directions (Reloc3r's
+  rotation and translation-direction objective, without the arccos's unbounded gradient)."""
+  rotation = jnp.sqrt(jnp.sum((pred[:, :3, :3] - gt[:, :3, :3]) ** 2, axis=(1, 2)) + 1e-12)
+  unit = lambda t: t / jnp.sqrt(jnp.sum(t * t, -1, keepdims=True) + 1e-12)
+  direction = jnp.sqrt(jnp.sum((unit(pred[:, :3, 3]) - unit(gt[:, :3, 3])) ** 2, -1) + 1e-12)
+  return jnp.mean(rotation + direction)
+
+
+def rotation_error_deg(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
+  cos = (np.trace(np.swapaxes(pred[:, :3, :3], 1, 2) @ gt[:, :3, :3], axis1=1, axis2=2) - 1) / 2
+  return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+def translation_error_deg(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
+  a, b = pred[:, :3, 3], gt[:, :3, 3]
+  cos = (a * b).sum(-1) / (np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1) + 1e-12)
+  return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+# ---------------------------------------------------------------- batches
+
+def photometric(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+  """Gain, per-channel tint, contrast and gamma: the lighting changes a foundation model
+  should ignore, applied alike to every view of a sample."""
+  gain = rng.uniform(0.6, 1.4)
+  tint = rng.uniform(0.85, 1.15, 3)
+  contrast = rng.uniform(0.7, 1.3)
+  gamma = rng.uniform(0.7, 1.4)
+  x = np.clip(image * gain * tint, 0.0, 1.0) ** gamma
+  return np.clip((x - x.mean()) * contrast + x.mean(), 0.0, 1.0).astype(np.float32)
+
+
+def depth_batch(data: list[Sequence_], batch: int,
+                rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+  """(ImageNet-normalised images [B, H, W, 3], depth [B, H, W]), random frames, flips."""
+  xs, ds = [], []
+  for _ in range(batch):
+    seq = data[rng.integers(len(data))]
+    n = rng.integers(len(seq.frames))
+    image, depth = photometric(seq.frames[n], rng), seq.depth[n]
+    if rng.random() < 0.5:
+      image, depth = image[:, ::-1], depth[:, ::-1]
+    xs.append(image)
+    ds.append(depth)
+  mean, std = np.asarray(depth_anything.IMAGENET_MEAN), np.asarray(depth_anything.IMAGENET_STD)
+  return ((np.stack(xs) - mean) / std).astype(np.float32), np.stack(ds).astype(np.float32)
+
+
+def pose_batch(data: list[Sequence_], batch: int,
+               rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+  """(view1, view2 [B, H, W, 3] in [-1, 1], pose [B, 4, 4] mapping view-2 points into view 1).
+
+  The views are frames ``gap`` apart, 1 <= |gap| <= MAX_GAP, either order; a flip mirrors
+  both views and conjugates the pose.
+  """
+  v1, v2, poses = [], [], []
+  for _ in range(batch):
+    seq = data[rng.integers(len(data))]
+    gap = int(rng.integers(1, MAX_GAP + 1)) * (1 if rng.random() < 0.5 else -1)
+    a = int(rng.integers(max(0, -gap), len(seq.frames) - max(0, gap)))
+    b = a + gap
+    pose = (np.linalg.inv(seq.cam_to_world[a]) @ seq.cam_to_world[b]).astype(np.float32)
+    state = rng.bit_generator.state
+    x1 = photometric(seq.frames[a], rng)
+    rng.bit_generator.state = state  # the same lighting change for both views
+    x2 = photometric(seq.frames[b], rng)
+    if rng.random() < 0.5:
+      x1, x2, pose = x1[:, ::-1], x2[:, ::-1], augment.flip_pose(pose)
+    v1.append(x1)
+    v2.append(x2)
+    poses.append(pose)
+  to_signed = lambda x: (2.0 * np.stack(x) - 1.0).astype(np.float32)
+  return to_signed(v1), to_signed(v2), np.stack(poses).astype(np.float32)
+
+
+# ---------------------------------------------------------------- training
+
+def _fit(loss_fn: Callable, params, batches: Callable[[np.random.Generator], tuple],
+         steps: int, learning_rate: float, seed: int, log: Callable[[str], None],
+         name: str):
+  """Adam with a cosine decay (warm-up 5 %), gradient clipping 1.0; returns the params."""
+  schedule = optax.warmup_cosine_decay_schedule(0.0, learning_rate, max(1, steps // 20), steps)
+  tx = optax.chain(optax.clip_by_global_norm(1.0), optax.adamw(schedule, weight_decay=1e-4))
+  opt_state = tx.init(params)
+
+  @jax.jit
+  def step(params, opt_state, *batch):
+    loss, grads = jax.value_and_grad(loss_fn)(params, *batch)
+    updates, opt_state = tx.update(grads, opt_state, params)
+    return optax.apply_updates(params, updates), opt_state, loss
+
+  rng = np.random.default_rng(seed)
+  start, window = time.perf_counter(), []
+  for i in range(steps):
+    params, opt_state, loss = step(params, opt_state, *batches(rng))
+    window.append(float(loss))
+    if (i + 1) % max(1, steps // 10) == 0:
+      log(f'{name} step {i + 1}/{steps}: loss {np.mean(window):.4f} '
+          f'({time.perf_counter() - start:.0f} s)')
+      window = []
+  return params
+
+
+def depth_network(depth_cfg) -> depth_anything.DepthAnythingV2:
+  """The plain (adapter-free) Depth Anything V2 of ``config.model.depth``'s sizes, relative head."""
+  return depth_anything.build_depth_anything(
+      depth_cfg.variant, 'relative', depth_cfg.pos_embed_interpolation, width=depth_cfg.width,
+      depth=depth_cfg.depth, num_heads=depth_cfg.num_heads, features=depth_cfg.features,
+      out_channels=depth_cfg.out_channels, out_indices=depth_cfg.out_indices)
+
+
+def pose_network(pose_cfg) -> reloc3r.Reloc3r:
+  """The plain Reloc3r (9-D + SVD head) of ``config.model.pose``'s sizes."""
+  return reloc3r.Reloc3r(
+      enc_width=pose_cfg.enc_width, enc_depth=pose_cfg.enc_depth, enc_heads=pose_cfg.enc_heads,
+      dec_width=pose_cfg.dec_width, dec_depth=pose_cfg.dec_depth, dec_heads=pose_cfg.dec_heads,
+      mlp_ratio=pose_cfg.mlp_ratio, head='reloc3r', head_width=pose_cfg.head_width)
+
+
+def predict_disparity(model, params, images_norm: jnp.ndarray) -> jnp.ndarray:
+  """Relative disparity at the input size [B, H, W]."""
+  disp = model.apply({'params': params}, images_norm)
+  return depth_anything.postprocess_relative_depth(disp, images_norm.shape[1:3])
+
+
+def train_depth(model, data, val, *, steps: int, batch: int, learning_rate: float, seed: int,
+                log: Callable[[str], None]) -> tuple[dict, dict]:
+  height, width = data[0].frames.shape[1:3]
+  params = model.init(jax.random.key(seed), jnp.zeros((1, height, width, 3)))['params']
+
+  def loss_fn(params, x, depth):
+    disp = model.apply({'params': params}, x)
+    disp = depth_anything.postprocess_relative_depth(disp, depth.shape[1:3])
+    return scale_invariant_disparity_loss(disp, depth)
+
+  params = _fit(loss_fn, params, lambda rng: depth_batch(data, batch, rng), steps,
+                learning_rate, seed, log, 'depth')
+  return params, evaluate_depth(model, params, val)
+
+
+def evaluate_depth(model, params, val: list[Sequence_]) -> dict:
+  """Median-scaled AbsRel on every 5th val frame (the demo's eval protocol)."""
+  mean, std = np.asarray(depth_anything.IMAGENET_MEAN), np.asarray(depth_anything.IMAGENET_STD)
+  preds, gts = [], []
+  apply = jax.jit(lambda x: predict_disparity(model, params, x))
+  for seq in val:
+    for n in range(0, len(seq.frames), synthetic.EVAL_STRIDE):
+      x = ((seq.frames[n][None] - mean) / std).astype(np.float32)
+      preds.append(np.maximum(np.asarray(apply(x))[0], 1e-3))
+      gts.append(seq.depth[n])
+  metrics = depth_metrics.evaluate_depth(preds, gts)
+  return {'abs_rel': float(metrics['abs_rel']), 'frames': len(gts)}
+
+
+def train_pose(model, data, val, *, steps: int, batch: int, learning_rate: float, seed: int,
+               log: Callable[[str], None]) -> tuple[dict, dict]:
+  height, width = data[0].frames.shape[1:3]
+  dummy = jnp.zeros((1, height, width, 3))
+  params = model.init(jax.random.key(seed), dummy, dummy)['params']
+
+  def loss_fn(params, v1, v2, pose):
+    return pose_loss(model.apply({'params': params}, v1, v2)['pose'], pose)
+
+  params = _fit(loss_fn, params, lambda rng: pose_batch(data, batch, rng), steps,
+                learning_rate, seed, log, 'pose')
+  return params, evaluate_pose(model, params, val, seed)
+
+
+def evaluate_pose(model, params, val: list[Sequence_], seed: int) -> dict:
+  """Median rotation and translation-direction errors (degrees) on val pairs one frame apart."""
+  apply = jax.jit(lambda a, b: model.apply({'params': params}, a, b)['pose'])
+  rot, trans = [], []
+  for seq in val:
+    x = (2.0 * seq.frames - 1.0).astype(np.float32)
+    pred = np.asarray(apply(x[:-1], x[1:]))
+    gt = np.linalg.inv(seq.cam_to_world[:-1]) @ seq.cam_to_world[1:]
+    rot.append(rotation_error_deg(pred, gt))
+    trans.append(translation_error_deg(pred, gt))
+  return {'rotation_deg_median': float(np.median(np.concatenate(rot))),
+          'translation_deg_median': float(np.median(np.concatenate(trans)))}
+
+
+def write_safetensors(path: pathlib.Path, state: dict[str, np.ndarray], meta: dict) -> None:
+  """Atomic write (a temporary file renamed over the target)."""
+  from safetensors.numpy import save_file
+  tmp = path.with_suffix('.tmp')
+  save_file({k: np.ascontiguousarray(v, np.float32) for k, v in state.items()}, str(tmp),
+            metadata={k: str(v) for k, v in meta.items()})
+  tmp.replace(path)
+
+
+def load_config(path: str):
+  """``get_config()`` of a config file (configs/*.py import ``configs`` from the repo root)."""
+  sys.path.insert(0, str(pathlib.Path(path).resolve().parent.parent))
+  spec = importlib.util.spec_from_file_location('run_config', path)
+  module = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(module)
+  return module.get_config()
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+  parser = argparse.ArgumentParser(
+      prog='python -m endofast3r_jax.foundation',
+      description='Pretrain the demo\'s mini Depth Anything V2 and Reloc3r with supervision on '
+                  'a synthetic foundation-domain set and save them in the official formats.')
+  parser.add_argument('--config', default='configs/demo.py',
+                      help='config whose model sizes to use (configs/demo.py)')
+  parser.add_argument('--data', required=True, help='synthetic set rendered with --domain '
+                      'foundation')
+  parser.add_argument('--out', required=True, help='folder for the two .safetensors files')
+  parser.add_argument('--depth_steps', type=int, default=3000)
+  parser.add_argument('--pose_steps', type=int, default=3000)
+  parser.add_argument('--batch_size', type=int, default=16)
+  parser.add_argument('--learning_rate', type=float, default=3e-4)
+  parser.add_argument('--seed', type=int, default=0)
+  parser.add_argument('--only', choices=('depth', 'pose'), default=None,
+                      help='train one of the two models only')
+  args = parser.parse_args(argv)
+  config = load_config(args.config)
+  height, width = int(config.data.height), int(config.data.width)
+  out = pathlib.Path(args.out)
+  out.mkdir(parents=True, exist_ok=True)
+  train = load_sequences(args.data, 'train', height, width)
+  val = load_sequences(args.data, 'val', height, width)
+  print(f'{args.data}: {len(train)} train and {len(val)} val sequences at {height}x{width}')
+  record_path = out / RECORD_FILE
+  record = json.loads(record_path.read_text()) if record_path.is_file() else {}
+  common = dict(batch=args.batch_size, learning_rate=args.learning_rate, seed=args.seed,
+                log=print)
+  source = {'data': str(args.data), 'config': args.config, 'batch_size': args.batch_size,
+            'learning_rate': args.learning_rate, 'seed': args.seed}
+  if args.only in (None, 'depth'):
+    model = depth_network(config.model.depth)
+    params, metrics = train_depth(model, train, val, steps=args.depth_steps, **common)
+    write_safetensors(out / DEPTH_FILE, da_weights.depth_anything_state_dict(params), metrics)
+    record['depth'] = {**source, 'steps': args.depth_steps, 'val': metrics}
+    print(f'wrote {out / DEPTH_FILE}: val {metrics}')
+  if args.only in (None, 'pose'):
+    model = pose_network(config.model.pose)
+    params, metrics = train_pose(model, train, val, steps=args.pose_steps, **common)
+    write_safetensors(out / POSE_FILE, reloc3r_weights.reloc3r_state_dict(params), metrics)
+    record['pose'] = {**source, 'steps': args.pose_steps, 'val': metrics}
+    print(f'wrote {out / POSE_FILE}: val {metrics}')
+  record_path.write_text(json.dumps(record, indent=2))
+
+
+if __name__ == '__main__':
+  main()

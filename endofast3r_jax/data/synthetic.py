@@ -53,6 +53,7 @@ import os
 import pathlib
 import sys
 import time
+import warnings
 from typing import Sequence
 
 import cv2
@@ -99,7 +100,7 @@ class Domain:
 
 
 DOMAINS = {
-    'endoscope': Domain(radius=(9.0, 15.0), radius_change=(0.05, 0.25), fold_amp=(0.04, 0.3),
+    'endoscope': Domain(radius=(9.0, 15.0), radius_change=(0.05, 0.25), fold_amp=(0.1, 0.4),
                         focal_scale=(1.0, 1.0), light_power=(0.8, 1.8), light_offset=2.0,
                         ambient=(0.02, 0.05), specular=(0.15, 0.4), tint=0.04,
                         texture='tissue'),
@@ -129,6 +130,9 @@ class Tube:
   centre_amp: tuple[tuple[float, ...], tuple[float, ...]]  # (x/y, term), mm
   centre_freq: tuple[tuple[float, ...], tuple[float, ...]]  # rad/mm
   centre_phase: tuple[tuple[float, ...], tuple[float, ...]]
+  bend_amp: tuple[float, float]  # x/y, mm: shorter bends on top of the course
+  bend_freq: tuple[float, float]  # rad/mm
+  bend_phase: tuple[float, float]
   radius_amp: tuple[float, ...]  # relative
   radius_freq: tuple[float, ...]  # rad/mm
   radius_phase: tuple[float, ...]
@@ -143,9 +147,15 @@ class Tube:
   lobe_phase: tuple[float, float]
   z_range: tuple[float, float] = (-400.0, 800.0)
 
-  def centre(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+  def course(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The slow part of the centre line (x, y), mm: the camera looks along its tangent."""
     return tuple(_sines(z, self.centre_amp[i], self.centre_freq[i], self.centre_phase[i])
                  for i in range(2))
+
+  def centre(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The centre line (x, y), mm: the course plus the bends."""
+    return tuple(c + _sines(z, self.bend_amp[i:i + 1], self.bend_freq[i:i + 1],
+                            self.bend_phase[i:i + 1]) for i, c in enumerate(self.course(z)))
 
   def mean_radius(self, z: np.ndarray) -> np.ndarray:
     """R(z), mm: the radius without folds and lobes."""
@@ -211,12 +221,16 @@ def random_tube(rng: np.random.Generator, length: float,
   """A random tube long enough for a camera travelling ``length`` mm (and looking 300 mm on)."""
   floats = lambda lo, hi, n: tuple(float(v) for v in rng.uniform(lo, hi, n))
   pairs = lambda lo, hi: tuple(floats(lo, hi, 2) for _ in range(2))
-  # Bends: curvature up to ~1/80 mm⁻¹, so the lumen ahead drifts across the view.
+  # The course bends gently (curvature up to ~1/80 mm⁻¹); shorter bends (periods 100-200 mm),
+  # which the camera does not turn with, sweep the lumen ahead and the walls across the view.
   return Tube(
       radius=float(rng.uniform(*domain.radius)),
       centre_amp=pairs(3.0, 12.0),
       centre_freq=pairs(0.008, 0.025),
       centre_phase=pairs(0, 2 * np.pi),
+      bend_amp=floats(4.0, 10.0, 2),
+      bend_freq=floats(0.035, 0.07, 2),
+      bend_phase=floats(0, 2 * np.pi, 2),
       radius_amp=tuple(np.array(floats(0.5, 1.0, 2)) * rng.uniform(*domain.radius_change) / 2),
       radius_freq=floats(0.02, 0.08, 2),
       radius_phase=floats(0, 2 * np.pi, 2),
@@ -359,6 +373,18 @@ def _rotation(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
   return np.eye(3) + np.sin(a) * k + (1 - np.cos(a)) * k @ k
 
 
+def _swing(rng: np.random.Generator, t: np.ndarray, amp: float,
+           periods: tuple[float, float]) -> np.ndarray:
+  """amp (1 − cos(2πt/P + φ)) / 2 [F]: between 0 and amp, period P frames in ``periods``."""
+  return amp * 0.5 * (1 - np.cos(2 * np.pi * t / rng.uniform(*periods) + rng.uniform(0, 2 * np.pi)))
+
+
+def _heading(rng: np.random.Generator, t: np.ndarray, drift: float) -> np.ndarray:
+  """Unit 2-vectors [2, F] in a random direction that drifts by up to ``drift`` rad."""
+  angle = rng.uniform(0, 2 * np.pi) + _smooth(rng, t, drift, (300, 600))
+  return np.stack([np.cos(angle), np.sin(angle)])
+
+
 def camera_path(rng: np.random.Generator, tube: Tube, frames: int) -> np.ndarray:
   """Smooth camera-to-world poses [F, 4, 4]: forward 0.45–0.75 mm/frame, off the centre line,
   looking along its tangent turned by a bias and slow drifts in yaw and pitch, and rolled."""
@@ -366,24 +392,24 @@ def camera_path(rng: np.random.Generator, tube: Tube, frames: int) -> np.ndarray
   speed = rng.uniform(0.45, 0.75)
   z = 10.0 + speed * t + _smooth(rng, t, 3.0, (60, 160))
   cx, cy = tube.centre(z)
-  # Off-axis: a per-sequence displacement plus slow sway, as fractions of the free radius,
-  # squashed smoothly below MAX_OFFSET (so the wall stays a few mm away).
-  heading = rng.uniform(0, 2 * np.pi)
-  offset = rng.uniform(0.0, 0.6) * np.array([np.cos(heading), np.sin(heading)])[:, None]
-  offset = offset + np.stack([_smooth(rng, t, 0.8, (60, 200)) for _ in range(2)])
+  # Off-axis: the distance from the centre line swings between ~0 and MAX_OFFSET of the free
+  # radius (squashed smoothly below it, so the wall stays a few mm away) while its direction
+  # drifts, plus sway.
+  offset = _swing(rng, t, MAX_OFFSET, (150, 300)) * _heading(rng, t, 1.5)
+  offset = offset + np.stack([_smooth(rng, t, 0.15, (50, 120)) for _ in range(2)])
   norm = np.linalg.norm(offset, axis=0) + 1e-12
   offset *= MAX_OFFSET * np.tanh(norm / MAX_OFFSET) / norm * tube.free_radius(z)
   position = np.stack([cx + offset[0], cy + offset[1], z], -1)
   eps = 1e-3
-  tx = (np.array(tube.centre(z + eps)) - np.array(tube.centre(z - eps))) / (2 * eps)
+  tx = (np.array(tube.course(z + eps)) - np.array(tube.course(z - eps))) / (2 * eps)
   forward = np.stack([tx[0], tx[1], np.ones_like(z)], -1)
   forward /= np.linalg.norm(forward, axis=-1, keepdims=True)
-  # Views towards the wall: a per-sequence bias and large, slow drifts (long periods keep the
-  # rate near SCARED's ~0.0035 rad/frame, see test_camera_turns_at_a_learnable_rate).
-  tilt, tilt_heading = np.deg2rad(rng.uniform(0, 30)), rng.uniform(0, 2 * np.pi)
-  yaw = tilt * np.cos(tilt_heading) + _smooth(rng, t, np.deg2rad(40), (250, 600))
-  pitch = tilt * np.sin(tilt_heading) + _smooth(rng, t, np.deg2rad(32), (250, 600))
-  roll = _smooth(rng, t, np.deg2rad(10), (200, 400)) + rng.uniform(0, 2 * np.pi)
+  # Views towards the wall: the tilt from the tangent swings between ~0 and 35-50 degrees over a
+  # few hundred frames (the far lumen goes from the centre to a corner or out of view) while its
+  # direction drifts; slow swings keep the rate near SCARED's (test_camera_turns_at_a_learnable_rate).
+  tilt = _swing(rng, t, np.deg2rad(rng.uniform(35, 50)), (260, 420)) * _heading(rng, t, 0.6)
+  yaw, pitch = tilt
+  roll = _smooth(rng, t, np.deg2rad(8), (200, 400)) + rng.uniform(0, 2 * np.pi)
   x_axis = np.cross(np.array([0.0, 1.0, 0.0]), forward)
   x_axis /= np.linalg.norm(x_axis, axis=-1, keepdims=True)
   y_axis = np.cross(forward, x_axis)
@@ -494,6 +520,12 @@ def _bracket(tube: Tube, origin: np.ndarray, rays: np.ndarray,
   return s, tube.signed(origin + s[:, None] * rays)
 
 
+def _shoulder(x: np.ndarray, knee: float = 0.6) -> np.ndarray:
+  """Identity below ``knee``, then a smooth (C¹) roll-off towards 1: near walls saturate softly."""
+  x = np.maximum(x, 0.0)
+  return np.where(x < knee, x, knee + (1 - knee) * (1 - np.exp(-(x - knee) / (1 - knee))))
+
+
 def render(tube: Tube, albedo: list[np.ndarray], wetness: list[np.ndarray], pose: np.ndarray,
            k: np.ndarray, height: int, width: int, lighting: Lighting,
            exposure: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
@@ -506,7 +538,7 @@ def render(tube: Tube, albedo: list[np.ndarray], wetness: list[np.ndarray], pose
   depth, valid = cast(tube, origin, rays, height, width)
   points = origin + depth[:, None] * rays
   # Surface normal: the gradient of the radial distance field, by forward differences.
-  h = np.float32(1e-2)
+  h = np.float32(5e-2)  # 10 table rows: the nearest-row lookup adds little noise
   f0 = tube.signed(points)
   normal = np.stack([tube.signed(points + h * e) - f0 for e in np.eye(3, dtype=np.float32)], -1)
   normal /= np.linalg.norm(normal, axis=-1, keepdims=True) + 1e-12
@@ -537,7 +569,7 @@ def render(tube: Tube, albedo: list[np.ndarray], wetness: list[np.ndarray], pose
   shading = lighting.ambient + (1 - lighting.ambient) * cos
   radiance = ((colour * shading[..., None] + specular[..., None]) * falloff[..., None]
               * np.asarray(lighting.tint, np.float32))
-  rgb = np.clip(radiance, 0.0, 1.0) ** (1 / 2.2)
+  rgb = _shoulder(radiance) ** (1 / 2.2)
   depth = depth.reshape(shape)
   depth = np.where(valid.reshape(shape) & (depth < MAX_DEPTH), depth, 0.0)
   return rgb.astype(np.float32), depth.astype(np.float32)
@@ -723,7 +755,8 @@ def depth_baselines(depths: Sequence[np.ndarray]) -> dict[str, float]:
   gt = np.stack(depths).astype(np.float64)
   valid = (gt > depth_metrics.MIN_DEPTH) & (gt < depth_metrics.MAX_DEPTH)
   inverse = np.where(valid, 1 / np.where(valid, gt, 1.0), np.nan)
-  with np.errstate(all='ignore'):
+  with warnings.catch_warnings():  # pixels that no image sees give NaN, then are ignored
+    warnings.simplefilter('ignore', RuntimeWarning)
     mean_map = np.nanmean(inverse, 0)
     normalised = inverse / np.nanmedian(inverse, axis=(1, 2), keepdims=True)
     spread = np.nanmean(np.nanstd(normalised, 0)) / np.nanmean(np.nanmean(normalised, 0))

@@ -100,21 +100,27 @@ def _apply_flow_net(model: EndoFASt3r, params: Params, batch_stats: Params, meth
   return out, {**batch_stats, **updated['batch_stats']}
 
 
-def _correspondence(model: EndoFASt3r, params: Params, batch_stats: Params, frames, frames_aug,
-                    num_scales: int, *, train_flow: bool, train_appearance: bool,
-                    loss_cfg) -> tuple[dict, Params]:
-  """Flow, registration, occlusion mask and calibrated target of every source frame.
+def _register(sources: jnp.ndarray, flows_high: jnp.ndarray, loss_cfg) -> jnp.ndarray:
+  """The raw sources [n, B, H, W, C] warped by full-resolution flows [S, n, B, H, W, 2] in one
+  sampling call, [S, n, B, H, W, C]."""
+  num_scales = flows_high.shape[0]
+  stacked = jnp.broadcast_to(sources, (num_scales,) + sources.shape)
+  return geometry.warp_by_flow(_merge(stacked, 3), _merge(flows_high, 3),
+                               align_corners=bool(loss_cfg.flow_align_corners)).reshape(
+                                   stacked.shape)
 
-  Per source f, in the reference's call order (forward flow, reverse flow, appearance flow):
-  - flow_s = OF(aug_f, aug_0), upsampled; registration_s = warp of the raw I_f by flow_s↑;
-  - mask = splat count of OF(aug_0, aug_f)_0↑ > threshold (scale 0 only, no gradient);
-  - AF_s = AF(registration_0, I_0); refined_s = clip(AF_s↑ · mask + I_0, 0, 1).
+
+def _flow_outputs(model: EndoFASt3r, params: Params, batch_stats: Params, frames, frames_aug, *,
+                  train_flow: bool, train_appearance: bool, loss_cfg) -> tuple[dict, Params]:
+  """The flow nets' outputs for every source frame, in the reference's call order per source f
+  (forward flow OF(aug_f, aug_0), reverse flow OF(aug_0, aug_f), appearance flow
+  AF(registration_0, I_0) with registration_0 the raw I_f warped by the forward flow_0).
 
   All sources go through each network in one call that stacks the reference's separate calls
-  (OF: forward_f, reverse_f for each f in turn; AF: one per f), with per-call BatchNorm, so
-  the compiled graph holds each network once. Returns source-major stacks: 'flow' (per scale
-  [n, B, h, w, 2]), 'mask' [n, B, H, W, 1], and 'registration', 'transform_high', 'refined'
-  [S, n, B, H, W, 3].
+  (OF: forward_f, reverse_f for each f in turn; AF: one per f), with per-call BatchNorm, so the
+  compiled graph holds each network once. Returns source-major stacks at the nets' native
+  scales: 'flow' and 'appearance_flow' (per scale [n, B, h, w, 2 | 3]), 'reverse_flow'
+  (scale 0, [n, B, h, w, 2]); :func:`correspondence` turns them into the loss targets.
   """
   size = frames.shape[2:4]
   target, target_aug = frames[:, 0], frames_aug[:, 0]
@@ -125,24 +131,47 @@ def _correspondence(model: EndoFASt3r, params: Params, batch_stats: Params, fram
       model, params, batch_stats, EndoFASt3r.flow,
       _merge(jnp.stack([sources_aug, targets_aug], axis=1), 3),
       _merge(jnp.stack([targets_aug, sources_aug], axis=1), 3), train_flow, calls=2 * n)
-  flows = [f.reshape((n, 2, batch) + f.shape[1:]) for f in flows[:num_scales]]
+  flows = [f.reshape((n, 2, batch) + f.shape[1:]) for f in flows]
   forward = [f[:, 0] for f in flows]
-  flow_high = jnp.stack([_upsample(_merge(f), size) for f in forward])
-  align = bool(loss_cfg.flow_align_corners)
-  registration = geometry.warp_by_flow(
-      _merge(jnp.broadcast_to(sources, (num_scales,) + sources.shape), 3), _merge(flow_high),
-      align_corners=align).reshape((num_scales, n) + target.shape)
-  mask = jax.lax.stop_gradient(geometry.occlusion_mask(
-      _upsample(_merge(flows[0][:, 1]), size), loss_cfg.occlusion_threshold))
-  mask = mask.reshape((n, batch) + mask.shape[1:])
+  registration0 = _register(sources, _upsample(_merge(forward[0]), size).reshape(
+      (1, n, batch) + size + (2,)), loss_cfg)[0]
   transforms, batch_stats = _apply_flow_net(
-      model, params, batch_stats, EndoFASt3r.appearance, _merge(registration[0]),
+      model, params, batch_stats, EndoFASt3r.appearance, _merge(registration0),
       _merge(jnp.broadcast_to(target, sources.shape)), train_appearance, calls=n)
-  transform_high = jnp.stack([_upsample(t, size) for t in transforms[:num_scales]])
+  transforms = [t.reshape((n, batch) + t.shape[1:]) for t in transforms]
+  return {'flow': forward, 'reverse_flow': flows[0][:, 1],
+          'appearance_flow': transforms}, batch_stats
+
+
+def correspondence(frames: jnp.ndarray, flow_outputs: dict, loss_cfg,
+                   num_scales: int) -> dict[str, Any]:
+  """Registration, occlusion mask and calibrated target of every source frame from the flow
+  nets' outputs (:func:`_flow_outputs`), at the first ``num_scales`` scales:
+
+  - registration_s = warp of the raw I_f by flow_s↑ (bilinear, border);
+  - mask = splat count of reverse_flow↑ > threshold (scale 0 only, no gradient);
+  - refined_s = clip(AF_s↑ · mask + I_0, 0, 1).
+
+  Every scale is first upsampled (bilinear, align_corners=True) to full resolution. Returns
+  source-major stacks: 'flow' (per scale [n, B, h, w, 2]), 'mask' [n, B, H, W, 1], and
+  'registration', 'transform_high', 'refined' [S, n, B, H, W, 3].
+  """
+  size = frames.shape[2:4]
+  target, sources = frames[:, 0], _sources(frames)
+  n, batch = sources.shape[:2]
+  forward = list(flow_outputs['flow'][:num_scales])
+  flow_high = jnp.stack([_upsample(_merge(f), size) for f in forward])
+  registration = _register(sources, flow_high.reshape((num_scales,) + sources.shape[:-1] + (2,)),
+                           loss_cfg)
+  mask = jax.lax.stop_gradient(geometry.occlusion_mask(
+      _upsample(_merge(flow_outputs['reverse_flow']), size), loss_cfg.occlusion_threshold))
+  mask = mask.reshape((n, batch) + mask.shape[1:])
+  transform_high = jnp.stack([_upsample(_merge(t), size)
+                              for t in flow_outputs['appearance_flow'][:num_scales]])
   transform_high = transform_high.reshape((num_scales, n) + target.shape)
   refined = jnp.clip(transform_high * mask + target, 0.0, 1.0)
   return {'flow': forward, 'registration': registration, 'mask': mask,
-          'transform_high': transform_high, 'refined': refined}, batch_stats
+          'transform_high': transform_high, 'refined': refined}
 
 
 def _check_scales(loss_cfg, available: int) -> int:
@@ -204,20 +233,19 @@ def _grouped_reprojection(preds: jnp.ndarray, targets: jnp.ndarray, mask: jnp.nd
 
 # ------------------------------------------------------------------------------------ phase 1
 
-def flow_phase_loss(params: Params, batch_stats: Params, batch: dict, rng: jax.Array, *,
-                    model: EndoFASt3r,
-                    loss_cfg: ml_collections.ConfigDict) -> tuple[jnp.ndarray, dict]:
-  """The optical-flow step (``compute_losses_0``): mean over scales s of
+def flow_phase_objective(frames: jnp.ndarray, flow_outputs: dict,
+                         loss_cfg: ml_collections.ConfigDict) -> tuple[jnp.ndarray, dict, dict]:
+  """``compute_losses_0`` on the flow nets' outputs (:func:`_flow_outputs`): mean over scales s
+  of
 
   Σ_f ⟨reproj(registration_{f,s}, sg(refined_{f,s}))⟩_M / n
     + w_flow · Σ_f smooth(flow_{f,s}, I_0 at scale s) / n / 2^s.
+
+  Returns (loss, metrics, small outputs).
   """
-  del rng  # the flow nets have no dropout
-  frames, frames_aug = _frames(batch)
-  params = _freeze_except(params, ('optical_flow',))
-  num_scales = _check_scales(loss_cfg, NUM_FLOW_SCALES)
-  corr, new_stats = _correspondence(model, params, batch_stats, frames, frames_aug, num_scales,
-                                    train_flow=True, train_appearance=False, loss_cfg=loss_cfg)
+  num_scales = _check_scales(loss_cfg, min(len(flow_outputs['flow']),
+                                           len(flow_outputs['appearance_flow'])))
+  corr = correspondence(frames, flow_outputs, loss_cfg, num_scales)
   colors = image_pyramid(frames[:, 0], num_scales)
   n = corr['mask'].shape[0]
   reprojection = _grouped_reprojection(corr['registration'],
@@ -240,56 +268,54 @@ def flow_phase_loss(params: Params, batch_stats: Params, batch: dict, rng: jax.A
   })
   outputs = {'flow0': corr['flow'][0][0], 'registration0': corr['registration'][0, 0],
              'mask': corr['mask'][0]}
+  return total, metrics, outputs
+
+
+def flow_phase_loss(params: Params, batch_stats: Params, batch: dict, rng: jax.Array, *,
+                    model: EndoFASt3r,
+                    loss_cfg: ml_collections.ConfigDict) -> tuple[jnp.ndarray, dict]:
+  """The optical-flow step: the flow nets (optical flow in training mode, the only one
+  trained; appearance flow in eval mode) and :func:`flow_phase_objective`."""
+  del rng  # the flow nets have no dropout
+  frames, frames_aug = _frames(batch)
+  params = _freeze_except(params, ('optical_flow',))
+  _check_scales(loss_cfg, NUM_FLOW_SCALES)
+  flow_outputs, new_stats = _flow_outputs(model, params, batch_stats, frames, frames_aug,
+                                          train_flow=True, train_appearance=False,
+                                          loss_cfg=loss_cfg)
+  total, metrics, outputs = flow_phase_objective(frames, flow_outputs, loss_cfg)
   return total, {'metrics': metrics, 'batch_stats': new_stats, 'outputs': outputs}
 
 
 # ------------------------------------------------------------------------------------ phase 2
 
-def main_phase_loss(params: Params, batch_stats: Params, batch: dict, rng: jax.Array, *,
-                    model: EndoFASt3r, loss_cfg: ml_collections.ConfigDict,
-                    frame_ids: Sequence[int] = (0, -1, 1)) -> tuple[jnp.ndarray, dict]:
-  """The depth / pose / appearance-flow step (``compute_losses``): mean over scales s of
+def main_phase_objective(frames: jnp.ndarray, K: jnp.ndarray, K_inv: jnp.ndarray,
+                         disparities: Sequence[jnp.ndarray], poses: jnp.ndarray,
+                         flow_outputs: dict, loss_cfg: ml_collections.ConfigDict, *,
+                         depth_range: tuple[float, float]) -> tuple[jnp.ndarray, dict, dict]:
+  """``generate_images_pred`` + ``compute_losses`` on the networks' outputs: mean over scales s
+  of
 
   Σ_f ⟨reproj(warp_f,s, refined_{f,s})⟩_M / n + w_ax Σ_f ⟨|refined_{f,s} − sg(reg_{f,0})|⟩_M / n
     + w_rs Σ_f smooth_bright(AF_{f,s}↑, I_0, sg(reg_{f,s}), M) / n
     + w_ds · smooth(disp_s / mean(disp_s), I_0 at scale s) / 2^s,
 
   where warp_f,s samples the raw I_f (bilinear, border, align_corners=True) at the projection
-  of disp_s↑ (full resolution) through K, K⁻¹ and T_f = pose(view1 = f, view2 = 0), used
-  directly as cam_T_cam for both sources (no inversion for f = −1). The pose network sees all
-  sources in one call (it has no batch statistics, so this equals one call per source).
-
-  ``loss_cfg.pose_input_order = 'temporal'`` is Monodepth2's convention instead: the earlier
-  frame is always view 1, T_f = pose(f, 0) for f < 0 and pose(0, f)⁻¹ for f > 0, so that one
-  forward motion has one sign (``frame_ids``: the batch's frame order, config.data.frame_ids).
-  ``loss_cfg.pose_source = 'ground_truth'`` takes T_f from ``batch['pose_gt']`` instead of the
-  network (an oracle ablation; the pose network then gets no gradient).
+  of disp_s↑ (full resolution, ``disp_to_depth`` over ``depth_range``) through K, K⁻¹ and
+  T_f = ``poses`` [n, B, 4, 4] (target-camera points into source f). ``disparities``: per scale
+  [B, h, w, 1]; ``flow_outputs`` as in :func:`_flow_outputs`. Returns (loss, metrics, small
+  outputs).
   """
-  frames, frames_aug = _frames(batch)
-  K, K_inv = jnp.asarray(batch['K']), jnp.asarray(batch['K_inv'])
-  chex.assert_shape([K, K_inv], (frames.shape[0], 3, 3))
   size = frames.shape[2:4]
-  params = _freeze_except(params, ('depth', 'pose', 'appearance_flow'))
-  depth_rng, pose_rng = jax.random.split(rng)
-  variables = _variables(params, batch_stats)
-  disps = model.apply(variables, frames_aug[:, 0], train=True, method=EndoFASt3r.disparities,
-                      rngs={'dropout': depth_rng})
-  num_scales = _check_scales(loss_cfg, len(disps))
-  sources, sources_aug = _sources(frames), _sources(frames_aug)
+  num_scales = _check_scales(loss_cfg, min(len(disparities), len(flow_outputs['flow']),
+                                           len(flow_outputs['appearance_flow'])))
+  sources = _sources(frames)
   n, batch_size = sources.shape[:2]
-  pose_source = loss_cfg.pose_source
-  if pose_source == 'ground_truth':
-    poses = _ground_truth_poses(batch, n, loss_cfg.ground_truth_translation_scale)
-  elif pose_source == 'network':
-    poses = _network_poses(model, variables, sources_aug, frames_aug[:, 0], pose_rng,
-                           _later_sources(loss_cfg, frame_ids, n))
-  else:
-    raise ValueError(f"loss.pose_source must be 'network' or 'ground_truth', got {pose_source!r}")
-  corr, new_stats = _correspondence(model, params, batch_stats, frames, frames_aug, num_scales,
-                                    train_flow=False, train_appearance=True, loss_cfg=loss_cfg)
+  chex.assert_shape(poses, (n, batch_size, 4, 4))
+  corr = correspondence(frames, flow_outputs, loss_cfg, num_scales)
   colors = image_pyramid(frames[:, 0], num_scales)
-  depths = jnp.stack([geometry.disp_to_depth(_upsample(disps[s], size), model.min_depth,
-                                             model.max_depth)[1] for s in range(num_scales)])
+  depths = jnp.stack([geometry.disp_to_depth(_upsample(disparities[s], size), *depth_range)[1]
+                      for s in range(num_scales)])
   every = (num_scales, n, batch_size)
   warped = geometry.warp_by_depth(
       _merge(jnp.broadcast_to(sources, every + sources.shape[2:]), 3),
@@ -309,7 +335,7 @@ def main_phase_loss(params: Params, batch_stats: Params, batch: dict, rng: jax.A
       ax += losses.transform_constraint(corr['refined'][s, i], registration[0, i], mask)
       rs += losses.transform_smoothness(corr['transform_high'][s, i], frames[:, 0],
                                         registration[s, i], mask)
-    smooth = losses.disparity_smoothness(disps[s], colors[s])
+    smooth = losses.disparity_smoothness(disparities[s], colors[s])
     loss_s = (rep / n + loss_cfg.transform_constraint_weight * ax / n
               + loss_cfg.transform_smoothness_weight * rs / n
               + loss_cfg.disparity_smoothness_weight * smooth / 2**s)
@@ -324,9 +350,53 @@ def main_phase_loss(params: Params, batch_stats: Params, batch: dict, rng: jax.A
       'visible_fraction': corr['mask'].mean(),
       'translation_norm': jnp.linalg.norm(poses[..., :3, 3], axis=-1).mean(),
   })
-  outputs = {'disp0': disps[0], 'depth0': depths[0], 'warped0': warped[0, 0],
+  outputs = {'disp0': disparities[0], 'depth0': depths[0], 'warped0': warped[0, 0],
              'refined0': corr['refined'][0, 0], 'mask': corr['mask'][0],
              'poses': jnp.moveaxis(poses, 0, 1)}
+  return total, metrics, outputs
+
+
+def main_phase_loss(params: Params, batch_stats: Params, batch: dict, rng: jax.Array, *,
+                    model: EndoFASt3r, loss_cfg: ml_collections.ConfigDict,
+                    frame_ids: Sequence[int] = (0, -1, 1)) -> tuple[jnp.ndarray, dict]:
+  """The depth / pose / appearance-flow step (``process_batch``): the networks (depth, pose and
+  appearance flow trained, optical flow in eval mode) and :func:`main_phase_objective`.
+
+  T_f = pose(view1 = f, view2 = 0), used directly as cam_T_cam for both sources (no inversion
+  for f = −1). The pose network sees all sources in one call (it has no batch statistics, so
+  this equals one call per source).
+
+  ``loss_cfg.pose_input_order = 'temporal'`` is Monodepth2's convention instead: the earlier
+  frame is always view 1, T_f = pose(f, 0) for f < 0 and pose(0, f)⁻¹ for f > 0, so that one
+  forward motion has one sign (``frame_ids``: the batch's frame order, config.data.frame_ids).
+  ``loss_cfg.pose_source = 'ground_truth'`` takes T_f from ``batch['pose_gt']`` instead of the
+  network (an oracle ablation; the pose network then gets no gradient).
+  """
+  frames, frames_aug = _frames(batch)
+  K, K_inv = jnp.asarray(batch['K']), jnp.asarray(batch['K_inv'])
+  chex.assert_shape([K, K_inv], (frames.shape[0], 3, 3))
+  params = _freeze_except(params, ('depth', 'pose', 'appearance_flow'))
+  depth_rng, pose_rng = jax.random.split(rng)
+  variables = _variables(params, batch_stats)
+  disps = model.apply(variables, frames_aug[:, 0], train=True, method=EndoFASt3r.disparities,
+                      rngs={'dropout': depth_rng})
+  _check_scales(loss_cfg, len(disps))
+  sources_aug = _sources(frames_aug)
+  n = sources_aug.shape[0]
+  pose_source = loss_cfg.pose_source
+  if pose_source == 'ground_truth':
+    poses = _ground_truth_poses(batch, n, loss_cfg.ground_truth_translation_scale)
+  elif pose_source == 'network':
+    poses = _network_poses(model, variables, sources_aug, frames_aug[:, 0], pose_rng,
+                           _later_sources(loss_cfg, frame_ids, n))
+  else:
+    raise ValueError(f"loss.pose_source must be 'network' or 'ground_truth', got {pose_source!r}")
+  flow_outputs, new_stats = _flow_outputs(model, params, batch_stats, frames, frames_aug,
+                                          train_flow=False, train_appearance=True,
+                                          loss_cfg=loss_cfg)
+  total, metrics, outputs = main_phase_objective(
+      frames, K, K_inv, disps, poses, flow_outputs, loss_cfg,
+      depth_range=(model.min_depth, model.max_depth))
   return total, {'metrics': metrics, 'batch_stats': new_stats, 'outputs': outputs}
 
 

@@ -8,12 +8,9 @@ import numpy as np
 import pytest
 from safetensors.numpy import save_file
 
-torch = pytest.importorskip('torch')
-transformers = pytest.importorskip('transformers')
-
-from endofast3r_jax.weights import depth_anything as da  # noqa: E402
-from endofast3r_jax.weights.common import read_state_dict  # noqa: E402
-from endofast3r_jax.weights.errors import CheckpointError, UnsafeCheckpointError  # noqa: E402
+from endofast3r_jax.weights import depth_anything as da
+from endofast3r_jax.weights.common import read_state_dict
+from endofast3r_jax.weights.errors import CheckpointError, UnsafeCheckpointError
 
 # A tiny HF model: 4 blocks of width 64, every block tapped, 8-channel neck.
 TINY = dict(variant='vits', width=64, depth=4, num_heads=2, features=16,
@@ -21,7 +18,13 @@ TINY = dict(variant='vits', width=64, depth=4, num_heads=2, features=16,
 
 
 @pytest.fixture(scope='module')
-def tiny_hf(tmp_path_factory):
+def torch():
+  return pytest.importorskip('torch')
+
+
+@pytest.fixture(scope='module')
+def tiny_hf(tmp_path_factory, torch):
+  transformers = pytest.importorskip('transformers')
   torch.manual_seed(1)
   backbone = transformers.Dinov2Config(
       hidden_size=64, num_hidden_layers=4, num_attention_heads=2, patch_size=14, image_size=518,
@@ -41,7 +44,7 @@ def tiny_hf(tmp_path_factory):
   return model, path / 'model.safetensors'
 
 
-def test_tiny_hub_file_matches_hf(tiny_hf, rng):
+def test_tiny_hub_file_matches_hf(tiny_hf, rng, torch):
   model, path = tiny_hf
   x = rng.standard_normal((2, 42, 56, 3)).astype(np.float32)
   with torch.no_grad():
@@ -130,7 +133,7 @@ class _Hostile:
     return os.system, (f'touch {self.sentinel}',)
 
 
-def test_hostile_pth_runs_nothing(tmp_path):
+def test_hostile_pth_runs_nothing(tmp_path, torch):
   sentinel = tmp_path / 'pwned'
   path = tmp_path / 'depth_anything_v2_vits.pth'
   torch.save({'pretrained.cls_token': torch.zeros(1, 1, 384), 'x': _Hostile(sentinel)}, path)

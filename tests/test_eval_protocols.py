@@ -63,8 +63,8 @@ def test_stereomis_gt_conversion_and_ate(tmp_path, rng):
   c2w[:, :3, :3] = Rotation.from_rotvec(rng.normal(0, 0.1, (n, 3))).as_matrix()
   c2w[:, :3, 3] = np.cumsum(rng.normal(0, 0.002, (n, 3)), 0)  # metres
   exports.write_tum(str(seq / 'groundtruth.txt'), c2w, timestamps=np.arange(1, n + 1))
-  for k in range(3, 10):
-    cv2.imwrite(str(seq / 'video_frames' / f'{k:06d}l.png'), np.zeros((32, 40, 3), np.uint8))
+  for k in range(3, 10):  # frame k is a flat image of grey level 20 k
+    cv2.imwrite(str(seq / 'video_frames' / f'{k:06d}l.png'), np.full((32, 40, 3), 20 * k, np.uint8))
   gt = protocols.stereomis_gt_relative(str(seq / 'groundtruth.txt'), 3, 9)
   # G_n = C_n^-1 C_n+1 with translations in mm; frame n is line n.
   c_mm = c2w.copy()
@@ -73,16 +73,22 @@ def test_stereomis_gt_conversion_and_ate(tmp_path, rng):
   assert gt.shape == (6, 4, 4)
 
   calls = []
+  chained = [np.eye(4)]  # C_3^-1 C_k from the GT relative poses, k = 3..9
+  for relative in gt:
+    chained.append(chained[-1] @ relative)
+  chained = np.stack(chained)
 
   def pose(a, b):
+    """The GT pose of the frames it is given: frame b -> frame a, C_a^-1 C_b."""
     assert a.shape == b.shape == (len(a), 16, 20, 3)
-    out = gt[len(calls):len(calls) + len(a)].copy()
+    frame = lambda images: np.rint(images.mean(axis=(1, 2, 3)) * 255 / 20).astype(int)
+    out = np.linalg.inv(chained[frame(a) - 3]) @ chained[frame(b) - 3]
     out[:, :3, 3] *= 0.01  # any global scale scores zero
-    calls.extend([0] * len(a))
+    calls.extend(frame(a).tolist())
     return out
 
   config = _config(tmp_path, stereomis={'sequence': 'P3', 'first_frame': 3, 'last_frame': 9})
   res = protocols.stereomis_pose(Predictor('gt', pose=pose), config, log=lambda _: None)
-  assert len(calls) == 6 and res['num_snippets'] == 5
+  assert calls == [3, 4, 5, 6, 7, 8] and res['num_snippets'] == 5
   assert res['ate_mean'] == pytest.approx(0.0, abs=1e-9)
   assert res['ate_rmse_sim3'] == pytest.approx(0.0, abs=1e-6)

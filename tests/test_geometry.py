@@ -12,8 +12,6 @@ from scipy.spatial.transform import Rotation
 
 from endofast3r_jax import geometry
 
-torch = pytest.importorskip('torch')
-
 
 # ------------------------------------------------------------------------------------ sampling
 
@@ -33,7 +31,7 @@ def test_grid_sample_matches_torch_value_and_gradient(align_corners, padding_mod
   image = rng.random((2, 7, 9, 3), dtype=np.float32)
   grid = _grid_with_edge_cases(rng, 2, 5, 6)
   cotangent = rng.standard_normal((2, 5, 6, 3)).astype(np.float32)
-
+  torch = pytest.importorskip('torch')
   image_t = torch.tensor(image.transpose(0, 3, 1, 2), requires_grad=True)
   grid_t = torch.tensor(grid, requires_grad=True)
   out_t = torch.nn.functional.grid_sample(image_t, grid_t, mode='bilinear',

@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from scipy import ndimage
 
 from configs import default
 from endofast3r_jax import geometry, objective
@@ -301,3 +302,280 @@ def test_ground_truth_pose_source_warps_with_the_batch_poses_and_leaves_the_pose
   with pytest.raises(ValueError, match='pose_source'):
     loss_fn(params)
 
+
+
+# ------------------------------------------------------------------------------------ reference
+# The released trainer's loss (tests/objective_torch_reference.py, float64 torch) and the
+# project's objective on the same network outputs. 176 px is torchmetrics' MS-SSIM minimum.
+
+REF_B, REF_H, REF_W, REF_SCALES = 2, 176, 192, 4
+
+
+@pytest.fixture(scope='module')
+def released():
+  torch = pytest.importorskip('torch')
+  pytest.importorskip('torchmetrics')
+  from tests import objective_torch_reference
+  threads = torch.get_num_threads()
+  torch.set_num_threads(1)  # float64 convolutions: 1 thread is ~3x cheaper on 2 shared cores
+  yield objective_torch_reference
+  torch.set_num_threads(threads)
+
+
+def _smooth(rng, shape, sigma) -> np.ndarray:
+  """Unit-range smooth noise over the two spatial axes (-3, -2) of ``shape``."""
+  x = ndimage.gaussian_filter(rng.standard_normal(shape), sigma=(0,) * (len(shape) - 3)
+                              + (sigma, sigma, 0))
+  return x / np.abs(x).max()
+
+
+def _network_outputs(rng, n: int = 2) -> tuple[np.ndarray, dict]:
+  """Frames [B, 1 + n, H, W, 3] and every network output the two phases consume.
+
+  The reverse flow is piecewise constant with dyadic values, so its splat counts are exact in
+  float32 and float64 (the 0.95 threshold cannot flip between the two) and include counts
+  between 0.5 and 0.95.
+  """
+  b, h, w = REF_B, REF_H, REF_W
+  frames = np.clip(0.5 + 0.45 * _smooth(rng, (b, 1 + n, h, w, 3), 3.0), 0, 1)
+  sizes = [(h // 2**s, w // 2**s) for s in range(REF_SCALES)]
+  flows = [3.0 * _smooth(rng, (n, b) + size + (2,), 4.0) for size in sizes]
+  steps = np.array([-1.5, -0.75, -0.25, 0.0, 0.0, 0.5, 1.25, 2.0])
+  blocks = rng.choice(steps, (n, b, h // 16, w // 16, 2))
+  reverse = np.repeat(np.repeat(blocks, 16, axis=2), 16, axis=3)
+  transforms = [0.4 * np.tanh(2 * _smooth(rng, (n, b) + size + (3,), 3.0)) for size in sizes]
+  disps = [0.05 + 0.1 * (1 + _smooth(rng, (b,) + size + (1,), 3.0)) for size in sizes]
+  angles = 0.02 * rng.standard_normal((n, b, 3))
+  translations = 0.02 * rng.standard_normal((n, b, 3))
+  poses = np.asarray(geometry.pose_from_axis_angle(jnp.asarray(angles, jnp.float32),
+                                                   jnp.asarray(translations, jnp.float32)))
+  f32 = lambda x: [np.asarray(a, np.float32) for a in x]
+  outputs = {'flow': f32(flows), 'reverse_flow': np.float32(reverse),
+             'appearance_flow': f32(transforms), 'disparities': f32(disps),
+             'poses': poses.astype(np.float32)}
+  return frames.astype(np.float32), outputs
+
+
+def _intrinsics(b: int, h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+  K = np.array([[0.82 * w, 0, 0.5 * w], [0, 1.02 * h, 0.5 * h], [0, 0, 1]], np.float32)
+  return np.stack([K] * b), np.stack([np.linalg.inv(K)] * b).astype(np.float32)
+
+
+def _torch_nchw(torch, x: np.ndarray, grad: bool = False):
+  t = torch.from_numpy(np.ascontiguousarray(np.moveaxis(x, -1, -3))).double()
+  return t.requires_grad_(grad)
+
+
+def _to_hwc(t) -> np.ndarray:
+  return np.moveaxis(t.detach().numpy(), -3, -1)
+
+
+def _released_inputs(torch, frames, outputs, frame_ids=(0, -1, 1)):
+  """The trainer's ``inputs`` and the network outputs (leaves with gradients) in its layout."""
+  colors = objective.image_pyramid(jnp.asarray(frames[:, 0]), REF_SCALES)
+  inputs = {('color', 0, s): _torch_nchw(torch, np.asarray(c)) for s, c in enumerate(colors)}
+  for i, f in enumerate(frame_ids[1:]):
+    inputs[('color', f, 0)] = _torch_nchw(torch, frames[:, 1 + i])
+  K3, K_inv3 = _intrinsics(*frames.shape[:1], *frames.shape[2:4])
+  for key, m in (('K', K3), ('inv_K', K_inv3)):
+    m4 = np.tile(np.eye(4), (len(m), 1, 1))
+    m4[:, :3, :3] = m
+    inputs[(key, 0)] = torch.from_numpy(m4)
+  nets = {}
+  for i, f in enumerate(frame_ids[1:]):
+    for s in range(REF_SCALES):
+      nets[('position', s, f)] = _torch_nchw(torch, outputs['flow'][s][i], True)
+      nets[('transform', s, f)] = _torch_nchw(torch, outputs['appearance_flow'][s][i], True)
+    nets[('position_reverse', 0, f)] = _torch_nchw(torch, outputs['reverse_flow'][i])
+    nets[('cam_T_cam', 0, f)] = torch.from_numpy(
+        outputs['poses'][i].astype(np.float64)).requires_grad_(True)
+  for s in range(REF_SCALES):
+    nets[('disp', s)] = _torch_nchw(torch, outputs['disparities'][s], True)
+  return inputs, nets
+
+
+def _released_grads(torch, nets, frame_ids=(0, -1, 1)) -> dict:
+  """d loss / d outputs of the torch leaves, in the project's layout (zeros where detached)."""
+  grad = lambda t: np.zeros(t.shape) if t.grad is None else t.grad.numpy()
+  hwc = lambda t: np.moveaxis(grad(t), -3, -1)
+  sources = frame_ids[1:]
+  return {
+      'flow': [np.stack([hwc(nets[('position', s, f)]) for f in sources])
+               for s in range(REF_SCALES)],
+      'appearance_flow': [np.stack([hwc(nets[('transform', s, f)]) for f in sources])
+                          for s in range(REF_SCALES)],
+      'disparities': [hwc(nets[('disp', s)]) for s in range(REF_SCALES)],
+      'poses': np.stack([grad(nets[('cam_T_cam', 0, f)]) for f in sources]),
+  }
+
+
+def _assert_grads_close(ours, expected, names):
+  for name in names:
+    for got, want in zip(jax.tree_util.tree_leaves(ours[name]),
+                         jax.tree_util.tree_leaves(expected[name])):
+      np.testing.assert_allclose(np.asarray(got), want, rtol=1e-4,
+                                 atol=1e-4 * np.abs(want).max() + 1e-12, err_msg=name)
+
+
+def _ref_config():
+  """The default config at the reference size; ``loss.flow_align_corners`` is the config's."""
+  config = default.get_config()
+  config.data.height, config.data.width = REF_H, REF_W
+  return config
+
+
+def _ours(loss_fn, frames, outputs):
+  """(loss, metrics), d loss / d outputs of ``loss_fn(frames, outputs) -> (loss, metrics,
+  images)`` in float64, like the reference. In float32, sample coordinates land on the other
+  side of an integer for ~1e-5 of the pixels, where bilinear sampling's gradient jumps."""
+  with jax.enable_x64(True):
+    f64 = lambda tree: jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64), tree)
+    (loss, metrics), grads = jax.jit(jax.value_and_grad(
+        lambda o: loss_fn(f64(frames), o)[:2], has_aux=True))(f64(outputs))
+  assert loss.dtype == jnp.float64
+  return (loss, metrics), grads
+
+
+def _assert_values(ours, expected):
+  """Loss and metrics within 1e-5 relative of the reference's."""
+  loss, metrics = ours
+  assert float(loss) == pytest.approx(expected['loss'], rel=1e-5)
+  for name, value in expected.items():
+    assert float(metrics[name]) == pytest.approx(value, rel=1e-5), name
+
+
+def test_flow_phase_matches_the_released_trainer(released):
+  import torch
+  rng = np.random.default_rng(3)
+  frames, outputs = _network_outputs(rng)
+  count = geometry.splat_count(jnp.asarray(_merge_sources(outputs['reverse_flow'])))
+  assert bool(jnp.any((count > 0.5) & (count <= 0.95)))  # the threshold matters here
+  config = _ref_config()
+  flow_outputs = {k: outputs[k] for k in ('flow', 'reverse_flow', 'appearance_flow')}
+  values, grads = _ours(lambda f, o: objective.flow_phase_objective(f, o, config.loss), frames,
+                         flow_outputs)
+  inputs, nets = _released_inputs(torch, frames, outputs)
+  reference = released.ReleasedObjective(REF_H, REF_W,
+                                         flow_align_corners=config.loss.flow_align_corners)
+  losses, ref_outputs = reference.flow_phase(inputs, nets)
+  losses['loss'].backward()
+  value = lambda key: float(losses[key].detach())
+  scales = range(REF_SCALES)
+  masks = np.stack([_to_hwc(ref_outputs[('occu_mask_backward', 0, f)]) for f in (-1, 1)])
+  expected = {'loss': value('loss'),
+              'reprojection': np.mean([value(('term', 'reprojection', s)) / 2 for s in scales]),
+              'flow_smoothness': np.mean([value(('term', 'flow_smoothness', s)) / 2
+                                          for s in scales]),
+              'visible_fraction': masks.mean(),
+              **{f'loss/scale_{s}': value(f'loss/{s}') for s in scales}}
+  _assert_values(values, expected)
+  expected_grads = _released_grads(torch, nets)
+  assert all(not g.any() for g in expected_grads['appearance_flow'])  # refined is detached
+  _assert_grads_close(grads, expected_grads, ('flow', 'appearance_flow'))
+
+
+def test_main_phase_matches_the_released_trainer(released):
+  import torch
+  rng = np.random.default_rng(4)
+  frames, outputs = _network_outputs(rng)
+  K, K_inv = _intrinsics(REF_B, REF_H, REF_W)
+  config = _ref_config()
+
+  def loss_fn(f, o):
+    flow_outputs = {k: o[k] for k in ('flow', 'reverse_flow', 'appearance_flow')}
+    return objective.main_phase_objective(
+        f, K.astype(f.dtype), K_inv.astype(f.dtype), o['disparities'], o['poses'],
+        flow_outputs, config.loss,
+        depth_range=(config.model.depth.min_depth, config.model.depth.max_depth))
+
+  values, grads = _ours(loss_fn, frames, outputs)
+  inputs, nets = _released_inputs(torch, frames, outputs)
+  reference = released.ReleasedObjective(REF_H, REF_W,
+                                         flow_align_corners=config.loss.flow_align_corners)
+  losses, ref_outputs = reference.main_phase(inputs, nets)
+  losses['loss'].backward()
+  value = lambda key: float(losses[key].detach())
+  scales = range(REF_SCALES)
+  term = lambda name, sources: np.mean([value(('term', name, s)) / sources for s in scales])
+  masks = np.stack([_to_hwc(ref_outputs[('occu_mask_backward', 0, f)]) for f in (-1, 1)])
+  expected = {'loss': value('loss'),
+              'reprojection': term('reprojection', 2),
+              'transform_constraint': term('transform_constraint', 2),
+              'transform_smoothness': term('transform_smoothness', 2),
+              'disparity_smoothness': term('disparity_smoothness', 1),
+              'visible_fraction': masks.mean(),
+              'translation_norm': np.linalg.norm(outputs['poses'][..., :3, 3], axis=-1).mean(),
+              **{f'loss/scale_{s}': value(f'loss/{s}') for s in scales}}
+  _assert_values(values, expected)
+  expected_grads = _released_grads(torch, nets)
+  assert all(not g.any() for g in expected_grads['flow'])  # the registration is detached
+  _assert_grads_close(grads, expected_grads, ('flow', 'appearance_flow', 'disparities', 'poses'))
+
+
+def _merge_sources(x: np.ndarray) -> np.ndarray:
+  return x.reshape((-1,) + x.shape[2:])
+
+
+def test_default_loss_constants_are_the_released_trainers(released):
+  loss = default.get_config().loss
+  options = released.RELEASED_OPTIONS
+  assert loss.ssim_weight == released.SSIM_WEIGHT
+  assert loss.occlusion_threshold == released.OCCLUSION_THRESHOLD
+  assert loss.transform_constraint_weight == options['transform_constraint']
+  assert loss.transform_smoothness_weight == options['transform_smoothness']
+  assert loss.disparity_smoothness_weight == options['disparity_smoothness']
+  assert loss.flow_smoothness_weight == options['position_smoothness']
+  assert loss.num_scales == len(options['scales'])
+  depth = default.get_config().model.depth
+  assert (depth.min_depth, depth.max_depth) == (options['min_depth'], options['max_depth'])
+  assert tuple(default.get_config().data.frame_ids) == options['frame_ids']
+
+
+def test_the_objective_and_model_input_checks_fire(rng):
+  config = default.get_config()
+  h, w = 96, 128
+  config.data.height, config.data.width = h, w
+  model = _model()
+  variables = init_variables(model, jax.random.PRNGKey(0), config)
+  params, stats = variables['params'], variables['batch_stats']
+  key = jax.random.PRNGKey(0)
+
+  def run(phase, batch, loss_cfg=config.loss, **kwargs):
+    return phase(params, stats, batch, key, model=model, loss_cfg=loss_cfg, **kwargs)
+
+  batch = _batch(rng, 1, h, w)
+  with pytest.raises(AssertionError):  # rank 4 instead of [B, F, H, W, 3]
+    run(objective.flow_phase_loss, {**batch, 'frames': batch['frames'][:, 0]})
+  with pytest.raises(ValueError, match=r"batch\['frames'\]"):  # a target without sources
+    run(objective.flow_phase_loss, {**batch, 'frames': batch['frames'][:, :1],
+                                    'frames_aug': batch['frames_aug'][:, :1]})
+  with pytest.raises(AssertionError):  # K of another batch size
+    run(objective.main_phase_loss, {**batch, 'K': np.concatenate([batch['K']] * 2)})
+  for phase in (objective.flow_phase_loss, objective.main_phase_loss):
+    for num_scales in (0, 5):
+      loss_cfg = config.loss.copy_and_resolve_references()
+      loss_cfg.num_scales = num_scales
+      with pytest.raises(ValueError, match='num_scales'):
+        run(phase, batch, loss_cfg)
+  temporal = config.loss.copy_and_resolve_references()
+  temporal.pose_input_order = 'temporal'
+  with pytest.raises(ValueError, match='frame_ids'):  # 3 frames, 2 ids
+    run(objective.main_phase_loss, batch, temporal, frame_ids=(0, -1))
+  frames = jnp.asarray(batch['frames'])
+  outputs = {'flow': [jnp.zeros((2, 1, h >> s, w >> s, 2)) for s in range(4)],
+             'reverse_flow': jnp.zeros((2, 1, h, w, 2)),
+             'appearance_flow': [jnp.zeros((2, 1, h >> s, w >> s, 3)) for s in range(4)]}
+  disps = [jnp.full((1, h >> s, w >> s, 1), 0.1) for s in range(4)]
+  with pytest.raises(AssertionError):  # one pose for two sources
+    objective.main_phase_objective(frames, batch['K'], batch['K_inv'], disps,
+                                   jnp.eye(4)[None, None], outputs, config.loss,
+                                   depth_range=(0.1, 150.0))
+
+  real = build_model(config)  # the model's own checks, before any parameter exists
+  x = jnp.zeros((1, h, w, 3))
+  with pytest.raises(ValueError, match='multiples of 32'):
+    real.init(key, x[:, :h - 16], x[:, :h - 16], method=EndoFASt3r.flow)
+  with pytest.raises(ValueError, match=r'must both be \[B, H, W, 3\]'):
+    real.init(key, x, x[:, :h // 2], method=EndoFASt3r.appearance)
+  with pytest.raises(AssertionError):  # an RGBA frame
+    real.init(key, jnp.zeros((1, h, w, 4)), method=EndoFASt3r.disparities)

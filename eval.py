@@ -6,6 +6,12 @@ A trained run (the params-only item of its orbax checkpoints)::
         --config.data.root=/data/SCARED --config.data.gt_depths=/data/SCARED/gt_depths.npz \\
         [--hamlyn_root=/data/hamlyn] [--stereomis_root=/data/StereoMIS]
 
+The released Endo-FASt3r model (``best_weights_2025.zip`` unpacked: depth_model.pth, pose.pth
+and the four flow-net files), every protocol, no training::
+
+    python eval.py --config configs/scared.py --weights_folder best_weights_2025 \\
+        --config.data.root=/data/SCARED --config.data.gt_depths=/data/SCARED/gt_depths.npz
+
 Zero-shot rows of Table 1 (official checkpoints, no training), alone or beside a run::
 
     python eval.py --config configs/scared.py --zero_shot dav2 --dav2_checkpoint depth_anything_v2_vits.pth ...
@@ -39,6 +45,8 @@ from endofast3r_jax import preflight
 _CONFIG = config_flags.DEFINE_config_file('config', None, 'Config file (configs/*.py).',
                                           lock_config=False)
 _CHECKPOINT = flags.DEFINE_string('checkpoint', None, 'Run workdir or its checkpoints/ folder.')
+_WEIGHTS = flags.DEFINE_string('weights_folder', None, 'The released Endo-FASt3r folder '
+                               '(depth_model.pth, pose.pth, the four flow-net files).')
 _STEP = flags.DEFINE_string('step', None, 'Checkpoint step: a number, "best", or latest if unset.')
 _OUT = flags.DEFINE_string('out', None, 'Report folder (default: the checkpoint directory).')
 _ZERO_SHOT = flags.DEFINE_enum('zero_shot', None, ['dav2', 'reloc3r'],
@@ -88,22 +96,32 @@ def _predictors(config):
   if _ZERO_SHOT.value:
     predictor, extras, _ = _zero_shot(config, _ZERO_SHOT.value)
     return [(predictor, extras, '')], _OUT.value or f'runs/zero_shot_{_ZERO_SHOT.value}'
-  if not _CHECKPOINT.value:
-    raise app.UsageError('give --checkpoint (a run), --zero_shot, or the `pose` command')
+  if not (_CHECKPOINT.value or _WEIGHTS.value):
+    raise app.UsageError('give --checkpoint (a run), --weights_folder (the released model), '
+                         '--zero_shot, or the `pose` command')
+  if _CHECKPOINT.value and _WEIGHTS.value:
+    raise app.UsageError('give --checkpoint or --weights_folder, not both')
   trained = _trained(config)
   zero_shot = [_zero_shot(config, m) for m, path in (('dav2', _DAV2.value),
                                                      ('reloc3r', _RELOC3R.value)) if path]
-  return [trained, *zero_shot], _OUT.value or _CHECKPOINT.value
+  return [trained, *zero_shot], _OUT.value or _CHECKPOINT.value or 'runs/released_weights'
 
 
 def _trained(config):
-  """(predictor, Table-1 extras, export folder name) of the run of --checkpoint."""
+  """(predictor, Table-1 extras, export folder name) of the run of --checkpoint or the
+  released model of --weights_folder."""
   from endofast3r_jax.evaluation import predictors
-  step = _STEP.value
-  step = int(step) if step is not None and step.isdigit() else step
-  model, variables, built = predictors.load_trained(config, _CHECKPOINT.value, step,
-                                                    merge_adapters=_MERGE.value)
-  predictor = predictors.trained(built, model, variables, name=f'Endo-FASt3r ({_CHECKPOINT.value})')
+  if _WEIGHTS.value:
+    model, variables, built = predictors.load_released(config, _WEIGHTS.value,
+                                                       merge_adapters=_MERGE.value)
+    name = f'Endo-FASt3r (released, {_WEIGHTS.value})'
+  else:
+    step = _STEP.value
+    step = int(step) if step is not None and step.isdigit() else step
+    model, variables, built = predictors.load_trained(config, _CHECKPOINT.value, step,
+                                                      merge_adapters=_MERGE.value)
+    name = f'Endo-FASt3r ({_CHECKPOINT.value})'
+  predictor = predictors.trained(built, model, variables, name=name)
   total, trainable = predictors.depth_parameter_counts(variables, config)
   import numpy as np
   probe = np.zeros((1, config.data.height, config.data.width, 3), np.float32)
@@ -230,6 +248,8 @@ def _preflight_problems(config) -> list[str]:
   else:
     problems = (preflight.run_problems('--checkpoint', _CHECKPOINT.value)
                 if _CHECKPOINT.value else [])
+    if _WEIGHTS.value:
+      problems += preflight.released_problems('--weights_folder', _WEIGHTS.value)
     problems += [p for flag in checkpoints.values() if flag.value
                  for p in preflight.file_problems(f'--{flag.name}', flag.value)]
   return problems + preflight.eval_problems(

@@ -73,6 +73,10 @@ def get_config() -> ml_collections.ConfigDict:
   })
 
   # ---------------------------------------------------------------- model
+  # The released Endo-FASt3r folder (best_weights_2025.zip unpacked: depth_model.pth, pose.pth
+  # and the four flow-net files) to fine-tune from; '' = model.*checkpoint* below. When set,
+  # those paths must be empty.
+  c.init_from = ''
   c.model = ml_collections.ConfigDict()
   # False: a run refuses to start while a checkpoint path below is empty (the method needs
   # the pretrained weights). True: an empty path starts that network from random weights.

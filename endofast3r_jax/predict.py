@@ -2,6 +2,8 @@
 
     python -m endofast3r_jax.predict --checkpoint runs/demo --frames data/synthetic/dataset3/keyframe1/image_02/data \\
         --out runs/demo/predict [--config configs/demo.py] [--merge_adapters]
+    python -m endofast3r_jax.predict --weights_folder best_weights_2025 --frames VIDEO.mp4 \\
+        --out runs/released/predict          # the released model (configs/scared.py)
 
 Writes to ``--out``:
 
@@ -16,7 +18,7 @@ Writes to ``--out``:
 
 It prints the latency per frame of the depth and pose networks (after one compiling call).
 Without ``--config`` the config saved with the checkpoint is used, its
-``compile_cache_dir`` included. A missing checkpoint or frame source is one message and exit
+``compile_cache_dir`` included (with ``--weights_folder``: configs/scared.py). A missing checkpoint or frame source is one message and exit
 status 1 (``--debug``: with the traceback); ``--verbose`` shows orbax's and JAX's logs.
 """
 
@@ -50,6 +52,8 @@ IMAGE_EXTS = ('.png', '.jpg', '.jpeg', '.bmp', '.tif', '.tiff')
 _CONFIG = config_flags.DEFINE_config_file('config', None, 'Config file (default: the run\'s own).',
                                           lock_config=False)
 _CHECKPOINT = flags.DEFINE_string('checkpoint', None, 'Run workdir or its checkpoints/ folder.')
+_WEIGHTS = flags.DEFINE_string('weights_folder', None, 'The released Endo-FASt3r folder '
+                               '(depth_model.pth, pose.pth, the four flow-net files).')
 _STEP = flags.DEFINE_string('step', None, 'Checkpoint step: a number, "best", or latest if unset.')
 _FRAMES = flags.DEFINE_string('frames', None, 'A folder of images (sorted by name) or a video.')
 _OUT = flags.DEFINE_string('out', None, 'Output folder.')
@@ -191,21 +195,32 @@ def predict(config, model, variables, frames: list[np.ndarray], out_dir: str, *,
 def main(argv: list[str]) -> None:
   if len(argv) > 1:
     raise app.UsageError(f'unexpected arguments {argv[1:]}')
-  for flag in (_CHECKPOINT, _FRAMES, _OUT):
+  for flag in (_FRAMES, _OUT):
     if not flag.value:
       raise app.UsageError(f'--{flag.name} is required')
+  if bool(_CHECKPOINT.value) == bool(_WEIGHTS.value):
+    raise app.UsageError('give --checkpoint (a run) or --weights_folder (the released model)')
   from endofast3r_jax.evaluation import predictors
-  problems = preflight.run_problems('--checkpoint', _CHECKPOINT.value)
+  problems = (preflight.released_problems('--weights_folder', _WEIGHTS.value) if _WEIGHTS.value
+              else preflight.run_problems('--checkpoint', _CHECKPOINT.value))
   if not os.path.exists(_FRAMES.value):
     problems.append(f'--frames: {_FRAMES.value} does not exist')
   preflight.require(problems)
-  config = _config(_CHECKPOINT.value)
+  if _WEIGHTS.value:
+    from endofast3r_jax import pretrained
+    config = _CONFIG.value or pretrained.released_config()
+  else:
+    config = _config(_CHECKPOINT.value)
   # A run saved before config.compile_cache_dir existed gets the default.
   compile_cache.enable(config.get('compile_cache_dir', compile_cache.DEFAULT_DIR))
-  step = _STEP.value
-  step = int(step) if step is not None and step.isdigit() else step
-  model, variables, built = predictors.load_trained(config, _CHECKPOINT.value, step,
-                                                    merge_adapters=_MERGE.value)
+  if _WEIGHTS.value:
+    model, variables, built = predictors.load_released(config, _WEIGHTS.value,
+                                                       merge_adapters=_MERGE.value)
+  else:
+    step = _STEP.value
+    step = int(step) if step is not None and step.isdigit() else step
+    model, variables, built = predictors.load_trained(config, _CHECKPOINT.value, step,
+                                                      merge_adapters=_MERGE.value)
   frames = list(read_frames(_FRAMES.value, config.data.height, config.data.width,
                             stride=_FRAME_STRIDE.value, max_frames=_MAX_FRAMES.value))
   predict(built, model, variables, frames, _OUT.value, batch_size=_BATCH.value,

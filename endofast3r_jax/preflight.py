@@ -29,11 +29,20 @@ def require(problems: Sequence[str]) -> None:
     raise ConfigError('\n'.join(problems))
 
 
-def checkpoint_problems(model_cfg: ml_collections.ConfigDict) -> list[str]:
+def checkpoint_problems(model_cfg: ml_collections.ConfigDict, init_from: str = '') -> list[str]:
   """``config.model``'s pretrained checkpoints: a path given must be a file, and an empty one
-  is refused unless ``model.allow_random_init`` (random weights are not an Endo-FASt3r run)."""
+  is refused unless ``model.allow_random_init`` (random weights are not an Endo-FASt3r run).
+
+  With ``init_from`` (``config.init_from``, the released Endo-FASt3r folder, which holds every
+  network) the folder must hold every released file and the checkpoint paths must be empty.
+  """
   paths = {f'model.{field}': model_cfg[field.split('.')[0]][field.split('.')[1]]
            for field in CHECKPOINT_FIELDS}
+  if init_from:
+    given = [name for name, path in paths.items() if path]
+    return released_problems('init_from', init_from) + (
+        [f'{", ".join(given)}: leave empty with init_from, whose folder holds every network']
+        if given else [])
   problems = [f'{name}: {path} is not a file' for name, path in paths.items()
               if path and not os.path.isfile(path)]
   empty = [name for name, path in paths.items() if not path]
@@ -49,6 +58,13 @@ def checkpoint_problems(model_cfg: ml_collections.ConfigDict) -> list[str]:
       problems.append(f'model.flow: give both {prefix}_encoder_checkpoint and {prefix}_checkpoint, '
                       f'or neither (got {encoder!r}, {decoder!r})')
   return problems
+
+
+def released_problems(flag: str, folder: str) -> list[str]:
+  """``folder`` must hold every file of the released Endo-FASt3r model (each missing one is
+  named)."""
+  from endofast3r_jax.weights import endofast3r  # pylint: disable=g-import-not-at-top
+  return endofast3r.released_file_problems(flag, folder)
 
 
 def root_problems(data_cfg: ml_collections.ConfigDict, *, must_exist: bool = True) -> list[str]:
@@ -83,7 +99,7 @@ def train_problems(config: ml_collections.ConfigDict) -> list[str]:
         config.data, config.data.train_split, config.data.frame_ids, with_gt=gt_poses))
     problems += sample_problems(lambda: pipeline.build_dataset(
         config.data, config.data.val_split, (0,), with_gt=True))
-  return problems + checkpoint_problems(config.model)
+  return problems + checkpoint_problems(config.model, config.init_from)
 
 
 def run_problems(flag: str, path: str) -> list[str]:

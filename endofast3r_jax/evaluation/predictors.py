@@ -65,6 +65,19 @@ def load_trained(config, checkpoint: str, step: int | str | None = None, *,
   return endofast3r.build_model(config), variables, config
 
 
+def load_released(config, folder: str, *,
+                  merge_adapters: bool = False) -> tuple[Any, dict[str, Any], Any]:
+  """(model, variables, config actually built) of the released Endo-FASt3r folder."""
+  from endofast3r_jax import pretrained
+  from endofast3r_jax.models import endofast3r
+  model, variables = pretrained.endofast3r(folder, config)
+  if merge_adapters:
+    variables = merge_variables(variables, config)
+    config = adapter_free_config(config)
+    model = endofast3r.build_model(config)
+  return model, variables, config
+
+
 def trained(config, model, variables: dict[str, Any], name: str = 'Endo-FASt3r') -> Predictor:
   """Depth (disp0 -> scaled disparity) and pose (view1 = frame a, view2 = frame b) of a run."""
   from endofast3r_jax import objective

@@ -28,6 +28,7 @@ from endofast3r_jax import preflight
 from endofast3r_jax.models import depth_anything, reloc3r
 from endofast3r_jax.models.flow import FlowNet, flow_net_from_config
 from endofast3r_jax.weights import af_sfmlearner, common
+from endofast3r_jax.weights import endofast3r as released
 from endofast3r_jax.weights import depth_anything as da_weights
 from endofast3r_jax.weights import reloc3r as reloc3r_weights
 
@@ -121,15 +122,21 @@ def _replace(variables: dict, network: str, loaded: dict) -> dict:
   return out
 
 
-def load_pretrained(variables: dict, model_config: ml_collections.ConfigDict) -> dict:
-  """Fill ``variables`` from the checkpoint paths of ``config.model``.
+def load_pretrained(variables: dict, model_config: ml_collections.ConfigDict,
+                    init_from: str = '') -> dict:
+  """Fill ``variables`` from the checkpoint paths of ``config.model``, or from the released
+  Endo-FASt3r folder ``init_from`` (``config.init_from``: all four networks, adapters included).
 
   A path that is not a file, or an empty one without ``model.allow_random_init``, raises a
   ConfigError naming the field (``preflight.checkpoint_problems``): a run without its
   pretrained weights is not an Endo-FASt3r run. With the opt-in, a network whose path is
   empty keeps its random initialisation, with a warning.
   """
-  preflight.require(preflight.checkpoint_problems(model_config))
+  preflight.require(preflight.checkpoint_problems(model_config, init_from))
+  if init_from:
+    template = jax.tree_util.tree_map(
+        lambda x: np.broadcast_to(np.zeros((), x.dtype), x.shape), variables)
+    return released.load_released(template, init_from)
   depth_path = model_config.depth.checkpoint
   if depth_path:
     variables = _replace(variables, 'depth', {'params': _load_depth(

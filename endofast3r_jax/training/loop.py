@@ -88,7 +88,8 @@ def endofast3r_task(config: ml_collections.ConfigDict) -> Task:
 
   return Task(
       init_variables=lambda rng: endofast3r.init_variables(model, rng, config),
-      load_pretrained=lambda variables: endofast3r.load_pretrained(variables, config.model),
+      load_pretrained=lambda variables: endofast3r.load_pretrained(variables, config.model,
+                                                                 config.init_from),
       flow_loss=functools.partial(objective.flow_phase_loss, model=model, loss_cfg=config.loss),
       main_loss=functools.partial(objective.main_phase_loss, model=model, loss_cfg=config.loss,
                                   frame_ids=tuple(config.data.frame_ids)),

@@ -194,6 +194,17 @@ def _torch_name(flax_key: str, naming: str) -> str:
   return flax_key
 
 
+def checkpoint_key(flax_path: str, naming: str = 'hf') -> str:
+  """The checkpoint key of a flat Flax path in ``naming`` (the path itself if none maps it)."""
+  return _torch_name(flax_path, naming)
+
+
+def unmatched_keys(state_dict: Mapping[str, Any], naming: str = 'hf') -> list[str]:
+  """The keys of ``state_dict`` that no rule of ``naming`` maps and that are not known-unused."""
+  return sorted(k for k in state_dict if not _UNUSED[naming].match(k)
+                and all(rule.match_torch(k) is None for rule in _RULES[naming]))
+
+
 def convert_depth_anything_state_dict(
     state_dict: Mapping[str, np.ndarray], source: str | Path = '<state dict>'
 ) -> tuple[dict[str, np.ndarray], dict[str, str]]:

@@ -1,13 +1,18 @@
 # Two commands do all the set-up on a fresh clone:
-#   make demo   - install, generate the synthetic dataset, train configs/demo.py and evaluate it
+#   make demo   - install, render the synthetic endoscope set, adapt the shipped mini foundation
+#                 models to it (configs/demo.py) and evaluate zero-shot against adapted
 #   make test   - install the test references and run the default (non-slow) test suite
+# make foundation re-creates the shipped mini foundation models (endofast3r_jax/data/foundation).
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 DEMO_DIR ?= runs/demo
-DATA_DIR ?= data/synthetic
+DATA_DIR ?= data/endoscope
+FOUNDATION_DATA ?= data/foundation
+FOUNDATION ?= endofast3r_jax/data/foundation
+SIZE := --height 128 --width 160
 
-.PHONY: demo test test-slow install install-dev benchmarks
+.PHONY: demo test test-slow install install-dev benchmarks foundation
 
 $(VENV)/.installed: requirements.txt
 	$(PYTHON) -m venv $(VENV)
@@ -24,11 +29,19 @@ install: $(VENV)/.installed
 install-dev: $(VENV)/.installed-dev
 
 $(DATA_DIR)/synthetic.json: | $(VENV)/.installed
-	$(PY) -m endofast3r_jax.data.synthetic --out $(DATA_DIR)
+	$(PY) -m endofast3r_jax.data.synthetic --domain endoscope --out $(DATA_DIR) $(SIZE)
+
+$(FOUNDATION_DATA)/synthetic.json: | $(VENV)/.installed
+	$(PY) -m endofast3r_jax.data.synthetic --domain foundation --out $(FOUNDATION_DATA) $(SIZE)
 
 demo: install $(DATA_DIR)/synthetic.json
 	$(PY) train.py --config configs/demo.py --workdir $(DEMO_DIR) --config.data.root=$(DATA_DIR)
-	$(PY) eval.py --config configs/demo.py --checkpoint $(DEMO_DIR) --config.data.root=$(DATA_DIR)
+	$(PY) eval.py --config configs/demo.py --checkpoint $(DEMO_DIR) --config.data.root=$(DATA_DIR) \
+	  --dav2_checkpoint $(FOUNDATION)/depth_anything_v2_mini.safetensors \
+	  --reloc3r_checkpoint $(FOUNDATION)/reloc3r_mini.safetensors
+
+foundation: install $(FOUNDATION_DATA)/synthetic.json
+	$(PY) -m endofast3r_jax.foundation --config configs/demo.py --data $(FOUNDATION_DATA) --out $(FOUNDATION)
 
 test: install-dev
 	$(PY) -m pytest -q -m "not slow"

@@ -1,33 +1,50 @@
-"""The embedded default: a small Endo-FASt3r on the generated synthetic endoscopy dataset.
+"""The embedded default: the paper's setup in miniature, on generated data, with no downloads.
 
-It needs no downloads and trains and evaluates on 2 CPU cores in minutes:
+Like Endo-FASt3r, it adapts two foundation models that were trained with supervision on other
+data: a small Depth Anything V2 and a small Reloc3r, pretrained on the synthetic *foundation*
+domain (``make foundation``; the files ship in ``endofast3r_jax/data/foundation/`` in the
+official checkpoint formats and load through the same importers as the real weights). The
+run adapts them self-supervised on the synthetic *endoscope* domain with the paper's
+partition: the backbones stay frozen; DoMoRA, the DPT neck and head, Reloc3r's patch_embed,
+dec_norm and the fresh Reloc3rX head train. The flow nets have no small checkpoint and start
+from random weights (``model.allow_random_init``). ::
 
-    python -m endofast3r_jax.data.synthetic --out data/synthetic
+    python -m endofast3r_jax.data.synthetic --out data/endoscope --height 128 --width 160
     python train.py --config configs/demo.py --workdir runs/demo
-    python eval.py --config configs/demo.py --checkpoint runs/demo
+    python eval.py --config configs/demo.py --checkpoint runs/demo \
+        --dav2_checkpoint endofast3r_jax/data/foundation/depth_anything_v2_mini.safetensors \
+        --reloc3r_checkpoint endofast3r_jax/data/foundation/reloc3r_mini.safetensors
 
-The architecture is the real one (DINOv2 + DPT depth, CroCo/Reloc3r pose with the Reloc3rX
-head, DoMoRA adapters, the AF-SfMLearner flow nets), at reduced width and depth and at
-128x160 instead of 256x320. Weights start random: there is nothing to download.
+The architecture is the real one at reduced width and depth, at 128x160 instead of 256x320.
 """
 
+import pathlib
+
 from configs import default
+
+FOUNDATION = pathlib.Path(__file__).resolve().parent.parent / 'endofast3r_jax/data/foundation'
 
 
 def get_config():
   config = default.get_config()
   config.data.dataset = 'synthetic'
-  config.data.root = 'data/synthetic'
+  config.data.root = 'data/endoscope'
   config.data.split = 'synthetic'
   config.data.height = 128
   config.data.width = 160
   config.data.num_workers = 2
-  config.model.allow_random_init = True
+  config.data.synthetic.domain = 'endoscope'
+  config.model.allow_random_init = True  # the flow nets only
+  config.model.depth.checkpoint = str(FOUNDATION / 'depth_anything_v2_mini.safetensors')
+  config.model.pose.checkpoint = str(FOUNDATION / 'reloc3r_mini.safetensors')
 
   depth = config.model.depth
   depth.width, depth.depth, depth.num_heads = 96, 4, 3
   depth.features, depth.out_channels, depth.out_indices = 32, (24, 48, 96, 96), (0, 1, 2, 3)
   depth.adapter.ranks = (8, 8, 4, 4)
+  # The mini foundation model saw only DA V2's normalised input; unlike the real DA V2 it does
+  # not tolerate raw [0, 1] frames (docs/training.md, "The embedded demo").
+  depth.input_normalization = 'imagenet'
 
   pose = config.model.pose
   pose.image_height, pose.image_width = 128, 160
@@ -46,12 +63,6 @@ def get_config():
   config.model.flow.resnet_width = 16
   config.model.flow.decoder_channels = (8, 16, 16, 32, 64)
 
-  # With no pretrained weights a frozen backbone is only a random projection, so the demo
-  # trains every depth and pose parameter (adapters included); with the official checkpoints
-  # keep the paper's partition from default.py.
-  config.trainable.depth = (r'depth/.*',)
-  config.trainable.pose = (r'pose/.*',)
-
   config.optim.batch_size = 4
   config.optim.epochs = 4
   config.optim.steps_per_epoch = 40
@@ -62,4 +73,7 @@ def get_config():
   config.logging.every_steps = 10
   config.logging.images_every_steps = 40
   config.eval.batch_size = 8
+  # The zero-shot rows run the foundation models at the demo's size (128x160 -> 126x154 for DA V2).
+  config.eval.zero_shot_depth_input_size = 126
+  config.eval.zero_shot_pose_width = 160
   return config

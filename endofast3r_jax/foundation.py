@@ -48,7 +48,7 @@ from endofast3r_jax.weights import reloc3r as reloc3r_weights
 DEPTH_FILE = 'depth_anything_v2_mini.safetensors'
 POSE_FILE = 'reloc3r_mini.safetensors'
 RECORD_FILE = 'foundation.json'
-MAX_GAP = 6  # frames between the two views of a pose pair
+MAX_GAP = 10  # frames between the two views of a pose pair
 
 
 @dataclasses.dataclass(frozen=True)
@@ -151,14 +151,15 @@ def pose_batch(data: list[Sequence_], batch: int,
                rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
   """(view1, view2 [B, H, W, 3] in [-1, 1], pose [B, 4, 4] mapping view-2 points into view 1).
 
-  The views are frames ``gap`` apart, 1 <= |gap| <= MAX_GAP, either order; a flip mirrors
-  both views and conjugates the pose.
+  View 2 is ``gap`` frames after view 1, 1 <= gap <= MAX_GAP: the temporal order in which the
+  demo feeds Reloc3rX (``loss.pose_input_order='temporal'``) and the pose protocol scores pairs.
+  A flip mirrors both views and conjugates the pose.
   """
   v1, v2, poses = [], [], []
   for _ in range(batch):
     seq = data[rng.integers(len(data))]
-    gap = int(rng.integers(1, MAX_GAP + 1)) * (1 if rng.random() < 0.5 else -1)
-    a = int(rng.integers(max(0, -gap), len(seq.frames) - max(0, gap)))
+    gap = int(rng.integers(1, MAX_GAP + 1))
+    a = int(rng.integers(len(seq.frames) - gap))
     b = a + gap
     pose = (np.linalg.inv(seq.cam_to_world[a]) @ seq.cam_to_world[b]).astype(np.float32)
     state = rng.bit_generator.state
@@ -268,17 +269,20 @@ def train_pose(model, data, val, *, steps: int, batch: int, learning_rate: float
 
 
 def evaluate_pose(model, params, val: list[Sequence_], seed: int) -> dict:
-  """Median rotation and translation-direction errors (degrees) on val pairs one frame apart."""
+  """Median rotation and translation-direction errors (degrees) on val pairs one frame apart,
+  and the translation error of a constant forward motion (0, 0, 1) beside them."""
   apply = jax.jit(lambda a, b: model.apply({'params': params}, a, b)['pose'])
-  rot, trans = [], []
+  rot, trans, forward = [], [], []
   for seq in val:
     x = (2.0 * seq.frames - 1.0).astype(np.float32)
     pred = np.asarray(apply(x[:-1], x[1:]))
     gt = np.linalg.inv(seq.cam_to_world[:-1]) @ seq.cam_to_world[1:]
     rot.append(rotation_error_deg(pred, gt))
     trans.append(translation_error_deg(pred, gt))
+    forward.append(translation_error_deg(np.broadcast_to(np.eye(4) + np.eye(4)[2:3].T @ np.eye(4)[3:4], gt.shape), gt))
   return {'rotation_deg_median': float(np.median(np.concatenate(rot))),
-          'translation_deg_median': float(np.median(np.concatenate(trans)))}
+          'translation_deg_median': float(np.median(np.concatenate(trans))),
+          'constant_forward_translation_deg_median': float(np.median(np.concatenate(forward)))}
 
 
 def write_safetensors(path: pathlib.Path, state: dict[str, np.ndarray], meta: dict) -> None:

@@ -52,9 +52,20 @@ class EndoFASt3r(nn.Module):
   pose_preprocess: Any = None
   min_depth: float = 0.1
   max_depth: float = 150.0
+  depth_input_normalization: str = 'none'
 
   def disparities(self, images01: jnp.ndarray, train: bool = False) -> tuple[jnp.ndarray, ...]:
-    """Target frame [B, H, W, 3] in [0, 1] -> 4 sigmoid disparities, finest first."""
+    """Target frame [B, H, W, 3] in [0, 1] -> 4 sigmoid disparities, finest first.
+
+    ``depth_input_normalization``: 'none' feeds the [0, 1] frame as the reference does;
+    'imagenet' applies Depth Anything V2's own input normalisation first (docs/depth.md).
+    """
+    if self.depth_input_normalization == 'imagenet':
+      images01 = ((images01 - jnp.asarray(depth_anything.IMAGENET_MEAN))
+                  / jnp.asarray(depth_anything.IMAGENET_STD))
+    elif self.depth_input_normalization != 'none':
+      raise ValueError(f'model.depth.input_normalization must be none or imagenet, got '
+                       f'{self.depth_input_normalization!r}')
     return tuple(self.depth(images01, train=train))
 
   def relative_pose(self, view1_01: jnp.ndarray, view2_01: jnp.ndarray,
@@ -102,6 +113,7 @@ def build_model(config: ml_collections.ConfigDict) -> EndoFASt3r:
       pose_preprocess=functools.partial(reloc3r.preprocess_for_reloc3r, target_width=width),
       min_depth=float(config.model.depth.min_depth),
       max_depth=float(config.model.depth.max_depth),
+      depth_input_normalization=config.model.depth.input_normalization,
   )
 
 

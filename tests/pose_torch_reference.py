@@ -2,15 +2,18 @@
 
 The encoder/decoder blocks and RoPE2D are mini-dust3r's (byte-identical to naver/croco). They are
 loaded from their files directly, because ``import mini_dust3r`` pulls in beartype, gradio and
-friends. The Reloc3r wiring (shared encoder, symmetric decoder) and both pose heads are written
-here from models.md §B and endofast3r_reference.md §3.3, independently of the JAX code.
-State-dict keys follow the Reloc3r checkpoints (models.md Appendix 2).
+friends. The Reloc3r wiring (shared encoder, symmetric decoder), both pose heads and the
+reference's DoMoRA wrapper of the fused ``qkv`` (``Vector_MoRA(DoRA(Linear))``) are written
+here from models.md §B and endofast3r_reference.md §2.1-2.2 and §3.3, independently of the JAX
+code. State-dict keys follow the Reloc3r checkpoints (models.md Appendix 2) and, with adapters,
+the released ``pose.pth`` (endofast3r_reference.md §2.4).
 """
 
 from __future__ import annotations
 
 import contextlib
 import functools
+import math
 import importlib.util
 import io
 import sys
@@ -36,6 +39,70 @@ def mini_dust3r_module(name: str) -> ModuleType:
     module_spec.loader.exec_module(module)
   sys.modules[module_spec.name] = module
   return module
+
+
+class TorchDoRA(nn.Module):
+  """§2.1: W = weight_m (weight_v + B A) / ||weight_v + B A||_row (scale 1); y = x Wᵀ + bias."""
+
+  def __init__(self, linear: nn.Linear, rank: int):
+    super().__init__()
+    w0 = linear.weight.detach()
+    self.weight_m = nn.Parameter(torch.linalg.norm(w0, dim=1, keepdim=True))
+    self.weight_v = nn.Parameter(w0.clone(), requires_grad=False)
+    self.bias = nn.Parameter(linear.bias.detach().clone())
+    self.lora_A = nn.Parameter(torch.empty(rank, w0.shape[1]))
+    self.lora_B = nn.Parameter(torch.zeros(w0.shape[0], rank))
+    nn.init.kaiming_uniform_(self.lora_A, a=math.sqrt(5))
+
+  def forward(self, x: torch.Tensor) -> torch.Tensor:
+    v = self.weight_v + self.lora_B @ self.lora_A
+    return F.linear(x, self.weight_m / torch.linalg.norm(v, dim=1, keepdim=True) * v, self.bias)
+
+
+class TorchVectorMoRA(nn.Module):
+  """§2.2, type 6: base(x) + f_decomp(M f_comp(x)): wrap-pad, RoPE per chunk, truncate / tile.
+  (Its dropout acts only in training; the tests call it in evaluation.)"""
+
+  def __init__(self, base_layer: TorchDoRA, rank: int):
+    super().__init__()
+    self.base_layer = base_layer
+    self.r = rank
+    self.lora_A = nn.Linear(rank, rank, bias=False)
+    nn.init.zeros_(self.lora_A.weight)
+
+  def forward(self, x: torch.Tensor) -> torch.Tensor:
+    out_f, in_f = self.base_layer.weight_v.shape
+    r, n = self.r, -(-in_f // self.r)
+    c = torch.cat([x, x[..., :n * r - in_f]], dim=-1).reshape(*x.shape[:-1], n, r)
+    inv_freq = 1.0 / (10000 ** (torch.arange(0, r, 2).float() / r))
+    angles = torch.outer(torch.arange(n).float(), inv_freq)
+    emb = torch.cat([angles, angles], dim=-1)
+    c = c * emb.cos() + torch.cat([-c[..., r // 2:], c[..., :r // 2]], dim=-1) * emb.sin()
+    y = self.lora_A(c).reshape(*x.shape[:-1], n * r)
+    y = torch.cat([y] * -(-out_f // y.shape[-1]), dim=-1)[..., :out_f]
+    return self.base_layer(x) + y
+
+
+def add_domora_(model: 'TorchReloc3r', enc_ranks, dec_ranks) -> None:
+  """The reference's order on every self-attention qkv: DoRA first, then MoRA around it."""
+  for blocks, ranks in ((model.enc_blocks, enc_ranks), (model.dec_blocks, dec_ranks)):
+    for block, rank in zip(blocks, ranks, strict=True):
+      block.attn.qkv = TorchVectorMoRA(TorchDoRA(block.attn.qkv, rank), rank)
+
+
+def train_adapters_(model: nn.Module, seed: int) -> None:
+  """'Trained' adapters: random lora_A, lora_B and M; weight_m and bias away from their init."""
+  gen = torch.Generator().manual_seed(seed)
+  randn = lambda t, s: s * torch.randn(t.shape, generator=gen)
+  with torch.no_grad():
+    for module in model.modules():
+      if isinstance(module, TorchDoRA):
+        module.lora_A.normal_(0, 0.5 / math.sqrt(module.lora_A.shape[1]), generator=gen)
+        module.lora_B.copy_(randn(module.lora_B, 0.05))
+        module.weight_m.mul_(1 + randn(module.weight_m, 0.1))
+        module.bias.add_(randn(module.bias, 0.05))
+      elif isinstance(module, TorchVectorMoRA):
+        module.lora_A.weight.copy_(randn(module.lora_A.weight, 0.3 / module.r))
 
 
 class TorchPatchEmbed(nn.Module):

@@ -49,6 +49,7 @@ DEPTH_FILE = 'depth_anything_v2_mini.safetensors'
 POSE_FILE = 'reloc3r_mini.safetensors'
 RECORD_FILE = 'foundation.json'
 MAX_GAP = 10  # frames between the two views of a pose pair
+CONSTANT_FORWARD = np.array([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 1], [0, 0, 0, 1]], np.float64)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -279,7 +280,7 @@ def evaluate_pose(model, params, val: list[Sequence_], seed: int) -> dict:
     gt = np.linalg.inv(seq.cam_to_world[:-1]) @ seq.cam_to_world[1:]
     rot.append(rotation_error_deg(pred, gt))
     trans.append(translation_error_deg(pred, gt))
-    forward.append(translation_error_deg(np.broadcast_to(np.eye(4) + np.eye(4)[2:3].T @ np.eye(4)[3:4], gt.shape), gt))
+    forward.append(translation_error_deg(np.broadcast_to(CONSTANT_FORWARD, gt.shape), gt))
   return {'rotation_deg_median': float(np.median(np.concatenate(rot))),
           'translation_deg_median': float(np.median(np.concatenate(trans))),
           'constant_forward_translation_deg_median': float(np.median(np.concatenate(forward)))}
@@ -313,9 +314,9 @@ def main(argv: Sequence[str] | None = None) -> None:
   parser.add_argument('--data', required=True, help='synthetic set rendered with --domain '
                       'foundation')
   parser.add_argument('--out', required=True, help='folder for the two .safetensors files')
-  parser.add_argument('--depth_steps', type=int, default=3000)
-  parser.add_argument('--pose_steps', type=int, default=3000)
-  parser.add_argument('--batch_size', type=int, default=16)
+  parser.add_argument('--depth_steps', type=int, default=1200)
+  parser.add_argument('--pose_steps', type=int, default=1500)
+  parser.add_argument('--batch_size', type=int, default=8)
   parser.add_argument('--learning_rate', type=float, default=3e-4)
   parser.add_argument('--seed', type=int, default=0)
   parser.add_argument('--only', choices=('depth', 'pose'), default=None,

@@ -1,0 +1,138 @@
+"""The real task (``loop.endofast3r_task``: the four real networks, the real objective and data
+pipeline) at test widths through ``train_and_evaluate``, in subprocesses (tests/real_task.py):
+
+- a train step leaves every frozen leaf of the paper's partition bitwise unchanged and moves
+  the trainable ones;
+- a run resumed from its step-1 checkpoint makes a step 2 bitwise equal to the uninterrupted
+  run's;
+- 2 simulated devices give the 1-device step (losses and parameters within 1e-5).
+
+The runs share one persistent compilation cache, so the resumed run does not compile again.
+"""
+
+import csv
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from configs import default
+from endofast3r_jax.data import synthetic
+from endofast3r_jax.training import checkpoint as ckpt_lib
+from tests import real_task
+
+SCRIPT = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'real_task.py')
+# The first step cannot move LoRA's A: its gradient is zero while B is zero (the reference's
+# init, DoRA and LoRA alike); the second step moves it.
+STILL_AFTER_ONE_STEP = re.compile(r".*\['adapter'\]\['lora_a'\]")
+
+
+@pytest.fixture(scope='module')
+def env(tmp_path_factory):
+  e = dict(os.environ)
+  e.update(JAX_COMPILATION_CACHE_DIR=str(tmp_path_factory.mktemp('jax_cache')),
+           JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS='0',
+           JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES='0',
+           JAX_DISABLE_MOST_OPTIMIZATIONS='1', JAX_PLATFORMS='cpu')
+  e.pop('XLA_FLAGS', None)
+  return e
+
+
+@pytest.fixture(scope='module')
+def data_root(tmp_path_factory):
+  root = tmp_path_factory.mktemp('endoscope')
+  synthetic.generate(root, sequences=1, frames=6, seed=0, height=real_task.HEIGHT,
+                     width=real_task.WIDTH, workers=1)
+  return str(root)
+
+
+def _run(workdir, data_root, env, **overrides):
+  args = [sys.executable, SCRIPT, str(workdir), data_root] + [
+      f'{k}={json.dumps(v)}' for k, v in overrides.items()]
+  proc = subprocess.run(args, env=env, capture_output=True, text=True, timeout=1200)
+  if proc.returncode:
+    raise AssertionError(f'real-task run failed ({proc.returncode}):\n{proc.stderr[-4000:]}')
+  return proc
+
+
+def _params(workdir, step):
+  return real_task.flat_numpy(ckpt_lib.restore_params(str(workdir), step)['params'])
+
+
+def _train_rows(workdir):
+  with open(os.path.join(workdir, 'metrics.csv'), newline='') as f:
+    return [r for r in csv.DictReader(f) if r['split'] == 'train']
+
+
+@pytest.fixture(scope='module')
+def two_steps(tmp_path_factory, data_root, env):
+  """1 device, 2 steps from random init; then step 2 again, resumed from the step-1 checkpoint.
+
+  Returns (workdir, flat params {'initial', 1, 2, 'resumed'}, the uninterrupted run's train rows
+  of metrics.csv).
+  """
+  workdir = tmp_path_factory.mktemp('one_device')
+  _run(workdir, data_root, env, **{'optim.epochs': 2})
+  with np.load(workdir / 'initial_params.npz') as f:
+    params = {'initial': dict(f), 1: _params(workdir, 1), 2: _params(workdir, 2)}
+  rows = _train_rows(workdir)
+  shutil.rmtree(workdir / 'checkpoints' / '2')
+  _run(workdir, data_root, env, **{'optim.epochs': 2})
+  params['resumed'] = _params(workdir, 2)
+  return workdir, params, rows
+
+
+def _trainable(key: str) -> bool:
+  """The paper's partition (configs/default.py) on a keystr path ['depth']['neck']..."""
+  path = '/'.join(re.findall(r"\['([^']+)'\]", key))
+  return any(re.fullmatch(p, path) for group in default.get_config().trainable.values()
+             for p in group)
+
+
+def test_a_step_keeps_frozen_leaves_and_moves_trainable_ones(two_steps):
+  _, params, _ = two_steps
+  initial, first, second = params['initial'], params[1], params[2]
+  assert initial.keys() == first.keys()
+  frozen = [k for k in initial if not _trainable(k)]
+  trainable = [k for k in initial if _trainable(k)]
+  for network in ('depth', 'pose'):  # both backbones are frozen, and not only them
+    assert any(k.startswith(f"['{network}']") for k in frozen)
+    assert any(k.startswith(f"['{network}']") and 'adapter' in k for k in trainable)
+  assert any(k.startswith("['optical_flow']") for k in trainable)
+  assert any(k.startswith("['appearance_flow']") for k in trainable)
+  for k in frozen:
+    np.testing.assert_array_equal(first[k], initial[k], err_msg=k)
+    np.testing.assert_array_equal(second[k], initial[k], err_msg=k)
+  still = [k for k in trainable if np.array_equal(first[k], initial[k])]
+  assert still and all(STILL_AFTER_ONE_STEP.fullmatch(k) for k in still), still
+  assert [k for k in trainable if np.array_equal(second[k], initial[k])] == []
+
+
+def test_resumed_step_is_bitwise_the_uninterrupted_one(two_steps):
+  workdir, params, rows = two_steps
+  want, got = params[2], params['resumed']
+  assert want.keys() == got.keys()
+  for k in want:
+    np.testing.assert_array_equal(got[k], want[k], err_msg=k)
+  resumed = _train_rows(workdir)
+  assert [r['step'] for r in rows] == [r['step'] for r in resumed] == ['1', '2']
+  assert resumed == rows  # every logged loss and metric of step 2, digit for digit
+
+
+def test_two_devices_match_one_device(two_steps, tmp_path, data_root, env):
+  _, params, rows = two_steps
+  env2 = dict(env, XLA_FLAGS='--xla_force_host_platform_device_count=2')
+  proc = _run(tmp_path, data_root, env2)
+  assert 'data mesh: 2 devices' in proc.stderr
+  one, two = rows[0], _train_rows(tmp_path)[0]
+  assert one['step'] == two['step'] == '1'
+  for col in ('flow/loss', 'main/loss', 'main/reprojection', 'flow/grad_norm', 'main/grad_norm'):
+    np.testing.assert_allclose(float(two[col]), float(one[col]), rtol=1e-5, err_msg=col)
+  got = _params(tmp_path, 1)
+  for k, v in params[1].items():
+    np.testing.assert_allclose(got[k], v, rtol=1e-5, atol=1e-6, err_msg=k)

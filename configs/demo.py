@@ -64,10 +64,10 @@ def get_config():
   config.model.flow.decoder_channels = (8, 16, 16, 32, 64)
 
   config.optim.batch_size = 4
-  config.optim.epochs = 4
+  config.optim.epochs = 5
   config.optim.steps_per_epoch = 40
-  config.optim.lr_step_epochs = 3
-  config.optim.learning_rate = 3e-4
+  config.optim.lr_step_epochs = 4
+  config.optim.learning_rate = 1e-4  # the paper's; 3e-4 wrecks the pretrained neck and head
 
   config.checkpoint.every_steps = 40
   config.logging.every_steps = 10

@@ -44,8 +44,19 @@ def test_configs_for_the_official_weights_refuse_empty_checkpoints(name):
   assert preflight.checkpoint_problems(config.model) == []
 
 
-def test_the_demo_opts_in_to_random_init():
-  assert preflight.checkpoint_problems(demo.get_config().model) == []
+def test_the_demo_loads_its_shipped_foundation_models_and_only_the_flow_nets_start_random():
+  model_cfg = demo.get_config().model
+  assert preflight.checkpoint_problems(model_cfg) == []
+  for path in (model_cfg.depth.checkpoint, model_cfg.pose.checkpoint):
+    assert pathlib.Path(path).is_file()
+    assert pathlib.Path(path).parent == REPO / 'endofast3r_jax' / 'data' / 'foundation'
+  flow = [model_cfg.flow[f'{p}_checkpoint'] for p in ('position_encoder', 'position',
+                                                        'transform_encoder', 'transform')]
+  assert flow == [''] * 4 and model_cfg.allow_random_init
+  # Without the opt-in only the flow nets are named: depth and pose have their files.
+  model_cfg.allow_random_init = False
+  [problem] = preflight.checkpoint_problems(model_cfg)
+  assert problem.startswith(ALL_EMPTY.replace('model.depth.checkpoint, model.pose.checkpoint, ', ''))
 
 
 def test_load_pretrained_refuses_random_init_unless_opted_in(caplog):

@@ -1,0 +1,349 @@
+"""The demo's mini foundation models (endofast3r_jax/foundation.py): the supervised losses
+against numpy, the pretraining batches against the sequences they are drawn from, and the
+shipped checkpoints (endofast3r_jax/data/foundation/) loading into configs/demo.py's model and
+the zero-shot predictors, every leaf equal to the file's tensor in Flax layout."""
+
+import logging
+import pathlib
+import re
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import traverse_util
+from safetensors.numpy import load_file
+from scipy.spatial.transform import Rotation
+
+from configs import demo
+from endofast3r_jax import foundation
+from endofast3r_jax.evaluation import predictors
+from endofast3r_jax.models import depth_anything
+from endofast3r_jax.models import endofast3r
+from endofast3r_jax.models import reloc3r
+from endofast3r_jax.weights import depth_anything as da_weights
+from endofast3r_jax.weights import reloc3r as reloc3r_weights
+
+SHIPPED = pathlib.Path(__file__).resolve().parents[1] / 'endofast3r_jax' / 'data' / 'foundation'
+DEPTH_FILE = SHIPPED / 'depth_anything_v2_mini.safetensors'
+POSE_FILE = SHIPPED / 'reloc3r_mini.safetensors'
+MEAN = np.array([0.485, 0.456, 0.406])  # ImageNet, as DA V2's own preprocessing
+STD = np.array([0.229, 0.224, 0.225])
+MIRROR = np.diag([-1.0, 1.0, 1.0, 1.0])
+# DPT's reassemble layers 0 and 1 upsample (x4, x2) with ConvTranspose2d: (in, out, kh, kw).
+DA_TRANSPOSED = re.compile(r'neck\.reassemble_stage\.layers\.[01]\.resize\.weight')
+
+
+# ---------------------------------------------------------------- losses
+
+def _si_loss_numpy(pred, depth):
+  losses = []
+  for p, d in zip(pred.astype(np.float64), depth.astype(np.float64)):
+    valid = d > 0
+    p, t = p[valid], 1.0 / d[valid]
+    scale = (p * t).sum() / (p * p).sum()
+    losses.append(np.mean(np.abs(scale * p - t)) / t.mean())
+  return np.mean(losses)
+
+
+def _depth_maps(rng, batch=3, h=6, w=7):
+  depth = rng.uniform(2.0, 80.0, (batch, h, w))
+  depth[rng.uniform(size=depth.shape) < 0.3] = 0.0  # invalid pixels
+  return depth.astype(np.float32)
+
+
+def test_scale_invariant_disparity_loss_matches_numpy(rng):
+  depth = _depth_maps(rng)
+  pred = rng.uniform(0.01, 1.0, depth.shape).astype(np.float32)
+  loss = float(foundation.scale_invariant_disparity_loss(jnp.asarray(pred), jnp.asarray(depth)))
+  expected = _si_loss_numpy(pred, depth)
+  assert expected > 0.05
+  np.testing.assert_allclose(loss, expected, rtol=1e-5)
+
+
+def test_scale_invariant_disparity_loss_is_zero_for_a_scaled_inverse_depth(rng):
+  depth = _depth_maps(rng)
+  scales = np.array([0.3, 7.0, 120.0])[:, None, None]
+  pred = np.where(depth > 0, scales / np.maximum(depth, 1e-6), rng.uniform(0, 5, depth.shape))
+  loss = foundation.scale_invariant_disparity_loss(jnp.asarray(pred, jnp.float32),
+                                                   jnp.asarray(depth))
+  assert abs(float(loss)) < 1e-6
+
+
+def test_scale_invariant_disparity_loss_ignores_the_scale_and_invalid_pixels(rng):
+  depth = _depth_maps(rng)
+  pred = rng.uniform(0.01, 1.0, depth.shape).astype(np.float32)
+  loss = lambda p: float(foundation.scale_invariant_disparity_loss(jnp.asarray(p, jnp.float32),
+                                                                   jnp.asarray(depth)))
+  reference = loss(pred)
+  np.testing.assert_allclose(loss(3.7 * pred), reference, rtol=1e-5)
+  np.testing.assert_allclose(loss(pred * np.array([0.01, 1.0, 50.0])[:, None, None]), reference,
+                             rtol=1e-5)
+  scrambled = np.where(depth > 0, pred, rng.uniform(-100.0, 100.0, depth.shape))
+  assert not np.array_equal(scrambled, pred)
+  np.testing.assert_allclose(loss(scrambled), reference, rtol=1e-6)
+
+
+def _random_poses(rng, n):
+  out = np.tile(np.eye(4), (n, 1, 1))
+  out[:, :3, :3] = Rotation.random(n, random_state=rng.integers(1 << 30)).as_matrix()
+  out[:, :3, 3] = rng.normal(size=(n, 3)) * 5.0
+  return out
+
+
+def test_pose_loss_matches_numpy_and_is_zero_at_the_ground_truth(rng):
+  gt, pred = _random_poses(rng, 4), _random_poses(rng, 4)
+  unit = lambda t: t / np.linalg.norm(t, axis=-1, keepdims=True)
+  expected = np.mean(np.linalg.norm(pred[:, :3, :3] - gt[:, :3, :3], axis=(1, 2))
+                     + np.linalg.norm(unit(pred[:, :3, 3]) - unit(gt[:, :3, 3]), axis=-1))
+  loss = foundation.pose_loss(jnp.asarray(pred, jnp.float32), jnp.asarray(gt, jnp.float32))
+  assert expected > 1.0
+  np.testing.assert_allclose(float(loss), expected, rtol=1e-5)
+  at_gt = foundation.pose_loss(jnp.asarray(gt, jnp.float32), jnp.asarray(gt, jnp.float32))
+  assert abs(float(at_gt)) < 1e-5
+  # The translation term sees directions only: scaling the predicted translation changes nothing.
+  scaled = pred.copy()
+  scaled[:, :3, 3] *= np.array([0.1, 2.0, 9.0, 40.0])[:, None]
+  np.testing.assert_allclose(float(foundation.pose_loss(jnp.asarray(scaled, jnp.float32),
+                                                        jnp.asarray(gt, jnp.float32))),
+                             expected, rtol=1e-5)
+
+
+# ---------------------------------------------------------------- batches
+
+H, W, FRAMES = 4, 6, 14
+
+
+def _labelled_sequences(rng, count=2):
+  """Frames whose content names (sequence, frame) and whose left-right ramp shows a flip."""
+  ramp = np.linspace(0.0, 0.2, W)[None, :, None]
+  seqs = []
+  for s in range(count):
+    level = 0.1 + 0.6 * (s * FRAMES + np.arange(FRAMES)) / (count * FRAMES)
+    frames = np.broadcast_to(level[:, None, None, None] + ramp, (FRAMES, H, W, 3))
+    depth = (1.0 + s * FRAMES + np.arange(FRAMES))[:, None, None] + np.linspace(0, 0.5, W)
+    seqs.append(foundation.Sequence_(
+        frames.astype(np.float32), np.broadcast_to(depth, (FRAMES, H, W)).copy(),
+        _random_poses(rng, FRAMES)))
+  return seqs
+
+
+def _identify(image, seqs):
+  """(sequence, frame, flipped) of an un-normalised, un-photometric image."""
+  hits = [(s, n, flipped) for s, seq in enumerate(seqs) for n in range(FRAMES)
+          for flipped in (False, True)
+          if np.allclose(image, seq.frames[n][:, ::-1] if flipped else seq.frames[n], atol=1e-6)]
+  assert len(hits) == 1, hits
+  return hits[0]
+
+
+def test_depth_batch_is_imagenet_normalised_and_flips_image_and_depth_together(rng,
+                                                                               monkeypatch):
+  seqs = _labelled_sequences(rng)
+  monkeypatch.setattr(foundation, 'photometric', lambda image, rng: image)
+  x, d = foundation.depth_batch(seqs, 32, np.random.default_rng(1))
+  assert x.shape == (32, H, W, 3) and d.shape == (32, H, W)
+  assert x.dtype == d.dtype == np.float32
+  flips = []
+  for image, depth in zip(x, d):
+    s, n, flipped = _identify(image * STD + MEAN, seqs)
+    expected = seqs[s].depth[n][:, ::-1] if flipped else seqs[s].depth[n]
+    np.testing.assert_array_equal(depth, expected.astype(np.float32))
+    flips.append(flipped)
+  assert 0 < sum(flips) < len(flips)
+
+
+def test_depth_batch_changes_the_lighting(rng):
+  seqs = _labelled_sequences(rng, 1)
+  x, _ = foundation.depth_batch(seqs, 8, np.random.default_rng(2))
+  images = x * STD + MEAN
+  assert images.min() >= -1e-6 and images.max() <= 1 + 1e-6
+  for image in images:
+    unchanged = [np.allclose(image, f, atol=1e-3) or np.allclose(image, f[:, ::-1], atol=1e-3)
+                 for f in seqs[0].frames]
+    assert not any(unchanged)
+
+
+def test_pose_batch_pairs_frames_in_temporal_order_with_their_relative_pose(rng, monkeypatch):
+  seqs = _labelled_sequences(rng)
+  monkeypatch.setattr(foundation, 'photometric', lambda image, rng: image)
+  v1, v2, poses = foundation.pose_batch(seqs, 48, np.random.default_rng(3))
+  assert v1.shape == v2.shape == (48, H, W, 3) and poses.shape == (48, 4, 4)
+  gaps, flips = set(), []
+  for a_img, b_img, pose in zip(v1, v2, poses):
+    s, a, flip_a = _identify((a_img + 1.0) / 2.0, seqs)
+    s_b, b, flip_b = _identify((b_img + 1.0) / 2.0, seqs)
+    assert s == s_b and flip_a == flip_b and 1 <= b - a <= foundation.MAX_GAP
+    c2w = seqs[s].cam_to_world
+    expected = np.linalg.inv(c2w[a]) @ c2w[b]  # view-2 camera points -> view-1 camera
+    if flip_a:
+      expected = MIRROR @ expected @ MIRROR
+    np.testing.assert_allclose(pose, expected, atol=1e-5)
+    gaps.add(b - a)
+    flips.append(flip_a)
+  assert len(gaps) > 3 and 0 < sum(flips) < len(flips)
+
+
+def test_pose_batch_gives_both_views_the_same_lighting_change(rng):
+  """A sequence whose frames are all one image: the two views are equal only if their
+  photometric change is."""
+  image = rng.uniform(0.05, 0.95, (H, W, 3)).astype(np.float32)
+  seq = foundation.Sequence_(np.broadcast_to(image, (FRAMES, H, W, 3)),
+                             np.ones((FRAMES, H, W), np.float32), _random_poses(rng, FRAMES))
+  v1, v2, _ = foundation.pose_batch([seq], 8, np.random.default_rng(4))
+  np.testing.assert_array_equal(v1, v2)
+  changed = (v1 + 1.0) / 2.0
+  for view in changed:
+    assert not (np.allclose(view, image, atol=1e-3) or np.allclose(view, image[:, ::-1],
+                                                                       atol=1e-3))
+  assert len({float(v.mean()) for v in v1}) == len(v1)  # a fresh change per sample
+
+
+# ---------------------------------------------------------------- the shipped checkpoints
+
+def _flax_layout(path, tensor, transposed_conv=False):
+  """torch Linear (out, in) -> kernel (in, out); Conv2d (out, in, kh, kw) and ConvTranspose2d
+  (in, out, kh, kw) -> kernel (kh, kw, in, out); every other tensor as it is."""
+  if not path.endswith('/kernel'):
+    return tensor
+  if tensor.ndim == 2:
+    return tensor.T
+  return tensor.transpose(2, 3, 0, 1) if transposed_conv else tensor.transpose(2, 3, 1, 0)
+
+
+def _expected_depth_leaves(flat_template):
+  """{flax path: the file's tensor in Flax layout} for every non-adapter leaf; checks that the
+  file's tensors are used once each."""
+  state = load_file(str(DEPTH_FILE))
+  out = {}
+  for path in flat_template:
+    if '/adapter/' not in path:
+      key = da_weights.checkpoint_key(path, 'hf')
+      out[path] = _flax_layout(path, state[key], bool(DA_TRANSPOSED.fullmatch(key)))
+  assert sorted(da_weights.checkpoint_key(p, 'hf') for p in out) == sorted(state)
+  return out
+
+
+def _expected_pose_leaves(flat_template, skip_head):
+  state = load_file(str(POSE_FILE))
+  out = {}
+  for path in flat_template:
+    if '/adapter/' in path or (skip_head and path.startswith('head/')):
+      continue
+    out[path] = _flax_layout(path, state[reloc3r_weights.torch_name(path)])
+  used = sorted(reloc3r_weights.torch_name(p) for p in out)
+  head = [k for k in state if k.startswith('pose_head.')]
+  assert used == sorted(set(state) - set(head) if skip_head else state) and head
+  return out
+
+
+def _random_like(shapes, rng):
+  return jax.tree_util.tree_map(lambda s: rng.normal(size=s.shape).astype(s.dtype), shapes)
+
+
+def test_shipped_checkpoints_load_into_the_demo_model(rng, caplog):
+  config = demo.get_config()
+  assert pathlib.Path(config.model.depth.checkpoint) == DEPTH_FILE
+  assert pathlib.Path(config.model.pose.checkpoint) == POSE_FILE
+  model = endofast3r.build_model(config)
+  assert model.depth_input_normalization == 'imagenet'
+  frames = jax.ShapeDtypeStruct((1, 2, config.data.height, config.data.width, 3), jnp.float32)
+  shapes = jax.eval_shape(model.init, jax.random.PRNGKey(0), frames)
+  variables = {'params': _random_like(dict(shapes['params']), rng),
+               'batch_stats': _random_like(dict(shapes['batch_stats']), rng)}
+
+  with caplog.at_level(logging.WARNING):
+    loaded = endofast3r.load_pretrained(variables, config.model)
+  random = [r.getMessage() for r in caplog.records if 'starts from RANDOM weights' in r.getMessage()]
+  assert len(random) == 2 and all('flow' in m for m in random)  # only the flow nets
+  for network in ('optical_flow', 'appearance_flow'):
+    assert loaded['params'][network] is variables['params'][network]
+    assert loaded['batch_stats'][network] is variables['batch_stats'][network]
+
+  before = traverse_util.flatten_dict(variables['params']['depth'], sep='/')
+  depth = traverse_util.flatten_dict(loaded['params']['depth'], sep='/')
+  assert depth.keys() == before.keys()
+  expected = _expected_depth_leaves(depth)
+  for path, value in depth.items():
+    np.testing.assert_array_equal(value, expected.get(path, before[path]), err_msg=path)
+  assert sum('/adapter/' in p for p in depth) == 40  # 4 blocks x query, value x 5 leaves
+
+  pose = traverse_util.flatten_dict(loaded['params']['pose'], sep='/')
+  pose_shapes = traverse_util.flatten_dict(shapes['params']['pose'], sep='/')
+  assert {p: v.shape for p, v in pose.items()} == {p: v.shape for p, v in pose_shapes.items()}
+  expected = _expected_pose_leaves(pose, skip_head=True)
+  for path, value in expected.items():
+    np.testing.assert_array_equal(pose[path], value, err_msg=path)
+  fresh = [p for p in pose if p not in expected]
+  assert any(p.startswith('head/') for p in fresh) and any('/adapter/' in p for p in fresh)
+  # The Reloc3rX head and the adapters are the network's own initialisation (seed 0).
+  patch = jnp.zeros((1, 16, 16, 3))
+  init = traverse_util.flatten_dict(
+      jax.jit(model.pose.init)(jax.random.PRNGKey(0), patch, patch)['params'], sep='/')
+  for path in fresh:
+    np.testing.assert_array_equal(pose[path], init[path], err_msg=path)
+
+
+def test_shipped_checkpoints_through_the_zero_shot_predictors(rng):
+  config = demo.get_config()
+  frames = rng.uniform(0.0, 1.0, (2, config.data.height, config.data.width, 3)).astype(np.float32)
+
+  net = foundation.depth_network(config.model.depth)
+  size = config.eval.zero_shot_depth_input_size
+  x = np.concatenate([depth_anything.preprocess_for_depth_anything(f, size) for f in frames])
+  shapes = jax.eval_shape(net.init, jax.random.PRNGKey(0), jnp.asarray(x))['params']
+  flat = _expected_depth_leaves(traverse_util.flatten_dict(shapes, sep='/'))
+  ref = np.asarray(net.apply({'params': traverse_util.unflatten_dict(flat, sep='/')},
+                             jnp.asarray(x)))
+  out = predictors.zero_shot_dav2(str(DEPTH_FILE), config).depth(frames)
+  assert out.shape == ref.shape == (2, 126, 154)
+  assert ref.min() > 0 and ref.std() > 0  # the pretrained relative head: a positive disparity
+  np.testing.assert_allclose(out, ref, rtol=1e-5, atol=1e-6 * np.abs(ref).max())
+
+  net = foundation.pose_network(config.model.pose)
+  width = config.eval.zero_shot_pose_width
+  view = lambda f: jnp.asarray(np.stack([reloc3r.preprocess_reloc3r_image(i, width) for i in f]))
+  a, b = view(frames), view(frames[::-1])
+  shapes = jax.eval_shape(net.init, jax.random.PRNGKey(0), a, b)['params']
+  flat = _expected_pose_leaves(traverse_util.flatten_dict(shapes, sep='/'), skip_head=False)
+  ref = np.asarray(net.apply({'params': traverse_util.unflatten_dict(flat, sep='/')}, a, b)['pose'])
+  out = predictors.zero_shot_reloc3r(str(POSE_FILE), config).pose(frames, frames[::-1])
+  assert out.shape == (2, 4, 4)
+  np.testing.assert_allclose(out, ref, atol=1e-5)
+  rotations = out[:, :3, :3]
+  np.testing.assert_allclose(rotations @ rotations.transpose(0, 2, 1), np.tile(np.eye(3), (2, 1, 1)),
+                             atol=1e-5)
+
+
+# ---------------------------------------------------------------- input normalisation
+
+class _ScaledInput(nn.Module):
+  """A stand-in depth network: 4 'disparities', a learned per-channel scale of its input."""
+
+  @nn.compact
+  def __call__(self, x, train=False):
+    scale = self.param('scale', lambda key: jnp.array([1.0, -2.0, 3.0]))
+    return [x[:, ::2 ** s, ::2 ** s] * scale for s in range(4)]
+
+
+def _disparities(normalization, x):
+  model = endofast3r.EndoFASt3r(depth=_ScaledInput(), pose=None, optical_flow=None,
+                                appearance_flow=None, depth_input_normalization=normalization)
+  variables = model.init(jax.random.PRNGKey(0), x, method=endofast3r.EndoFASt3r.disparities)
+  return model.apply(variables, x, method=endofast3r.EndoFASt3r.disparities)
+
+
+def test_imagenet_input_normalization_is_normalising_by_hand(rng):
+  x = rng.uniform(0.0, 1.0, (2, 8, 8, 3)).astype(np.float32)
+  by_hand = ((x - MEAN) / STD).astype(np.float32)
+  imagenet, none = _disparities('imagenet', jnp.asarray(x)), _disparities('none', by_hand)
+  assert len(imagenet) == len(none) == 4
+  for a, b, s in zip(imagenet, none, range(4)):
+    np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(a, by_hand[:, ::2 ** s, ::2 ** s] * [1.0, -2.0, 3.0], rtol=1e-6,
+                               atol=1e-6)
+  raw = _disparities('none', jnp.asarray(x))
+  np.testing.assert_allclose(raw[0], x * [1.0, -2.0, 3.0], rtol=1e-6)
+  with pytest.raises(ValueError, match=r"input_normalization must be none or imagenet, got 'dinov2'"):
+    _disparities('dinov2', jnp.asarray(x))

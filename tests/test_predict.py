@@ -51,7 +51,8 @@ def demo_run(tmp_path_factory):
 
 
 def test_eval_on_demo_checkpoint_prints_table(demo_run, tmp_path):
-  _, work, data = demo_run
+  from endofast3r_jax.models import endofast3r
+  config, work, data = demo_run
   out = subprocess.run(
       [sys.executable, 'eval.py', '--config', 'configs/demo.py', '--checkpoint', str(work),
        f'--config.data.root={data}', f'--out={tmp_path}', '--config.eval.batch_size=4'],
@@ -64,8 +65,17 @@ def test_eval_on_demo_checkpoint_prints_table(demo_run, tmp_path):
   assert depth['num_frames'] == 6 and 0.0 <= depth['a1'] <= 1.0 and depth['abs_rel'] > 0.0
   pose = results['pose']['synthetic']['1']
   assert pose['num_snippets'] == 6 and np.isfinite(pose['ate_mean'])
-  # configs/demo.py trains every depth parameter (random init: nothing to keep frozen).
-  assert results['total_m'] == results['train_m'] > 0.0
+  # configs/demo.py keeps the paper's partition: DoMoRA, the DPT neck and head train, the ViT
+  # backbone stays frozen.
+  model = endofast3r.build_model(config)
+  x = jax.ShapeDtypeStruct((1, config.data.height, config.data.width, 3), jnp.float32)
+  sizes = {'/'.join(str(k.key) for k in path): leaf.size for path, leaf in
+           jax.tree_util.tree_flatten_with_path(
+               jax.eval_shape(model.depth.init, jax.random.PRNGKey(0), x)['params'])[0]}
+  trains = lambda p: '/adapter/' in p or p.startswith(('neck/', 'head/'))
+  np.testing.assert_allclose(results['total_m'], sum(sizes.values()) / 1e6, rtol=1e-9)
+  np.testing.assert_allclose(results['train_m'],
+                             sum(n for p, n in sizes.items() if trains(p)) / 1e6, rtol=1e-9)
   assert (tmp_path / 'eval_results.md').read_text().startswith('| Dataset | Method |')
   exported = tmp_path / 'eval_exports'
   assert cv2.imread(str(exported / 'trajectories' / 'synthetic_sq1.png')) is not None

@@ -1,7 +1,7 @@
 r"""Train-step cost at the paper's full configuration, on whatever device is present.
 
     python benchmarks/train_step.py [--steps 3] [--batch 4] [--bf16] [--remat] [--fence]
-                                    [--compile-only]
+                                    [--compile-only | --lower-only]
 
 Batch 4 of 256x320 frames (F = 3), Depth Anything V2 Small + DoMoRA, Reloc3r-512 (ViT-L
 encoder, ViT-B decoder at 400x512) + DoMoRA with the Reloc3rX head, the AF-SfMLearner flow
@@ -10,7 +10,9 @@ nets, random weights. Reports the compile time, the median step time, the peak d
 outputs, temporaries), the FLOPs of one step from XLA's cost analysis and the
 achieved FLOP/s against a float32 matmul peak measured in the same run. Slow on CPU: use
 ``--steps 0`` (time the first step itself) or ``--compile-only`` (compile, FLOPs and buffer
-sizes where the step would not fit in memory).
+sizes where the step would not fit in memory). ``--lower-only`` traces the step on abstract
+inputs and prints XLA's cost analysis of the unoptimised program (no compile, no weights: about
+a minute and a few GB, to compare the FLOPs of two versions of the step).
 """
 
 from __future__ import annotations
@@ -98,6 +100,8 @@ def main() -> None:
                       help='timed steps after a warm-up one (3); 0 times the first step')
   parser.add_argument('--compile-only', action='store_true',
                       help='stop after the compile: FLOPs and XLA buffer sizes, no step')
+  parser.add_argument('--lower-only', action='store_true',
+                      help='trace on abstract inputs, FLOPs of the unoptimised program only')
   parser.add_argument('--batch', type=int, default=4, help='global batch (4, the paper)')
   parser.add_argument('--matmul', type=int, default=4096, help='peak matmul size (4096)')
   parser.add_argument('--bf16', action='store_true', help='bfloat16 frozen-backbone compute')
@@ -130,12 +134,21 @@ def main() -> None:
   rng = jax.random.PRNGKey(0)
   abstract_vars = jax.eval_shape(task.init_variables, rng)
   phases = loop.build_phases(task, abstract_vars['params'], config.optim)
-  variables = jax.jit(task.init_variables, out_shardings=mesh.replicated)(rng)
-  state = jax.jit(lambda v: state_lib.create(v, {p.name: p.tx for p in phases}, rng),
-                  out_shardings=mesh.replicated)(variables)
-  del variables
+  create_state = lambda v: state_lib.create(v, {p.name: p.tx for p in phases}, rng)
   schedule = optim.schedule_from_config(config.optim, task.steps_per_epoch)
   step_fn = mesh.jit_step(step_lib.make_train_step(phases, schedule))
+  if args.lower_only:
+    batch = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype),
+                         synthetic_batch(config, args.batch))
+    lowered = step_fn.lower(jax.eval_shape(create_state, abstract_vars), batch)
+    print('lowered:', json.dumps({
+        'batch': args.batch, 'backbone_dtype': config.precision.backbone_dtype,
+        'remat': config.precision.remat, 'gradient_fence': config.precision.gradient_fence,
+        'unoptimised_flops_per_step': float(lowered.cost_analysis()['flops'])}))
+    return
+  variables = jax.jit(task.init_variables, out_shardings=mesh.replicated)(rng)
+  state = jax.jit(create_state, out_shardings=mesh.replicated)(variables)
+  del variables
   batch = mesh.shard_batch(synthetic_batch(config, args.batch))
 
   t = time.perf_counter()

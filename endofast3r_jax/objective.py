@@ -194,17 +194,27 @@ def _later_sources(loss_cfg, frame_ids: Sequence[int], num_sources: int) -> np.n
   return np.asarray(frame_ids[1:]) > 0
 
 
-def _network_poses(model: EndoFASt3r, variables: dict, sources_aug: jnp.ndarray,
-                   target_aug: jnp.ndarray, rng: jax.Array, later: np.ndarray) -> jnp.ndarray:
+def _pose_pairs(num_sources: int, batch_size: int,
+                later: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+  """Static (view 1, view 2) indices into the batch's frames merged frame-major
+  ([F, B] -> F·B, target first), source-major over the pairs: (f, 0), or (0, f) for the
+  ``later`` sources."""
+  batch = np.arange(batch_size)
+  sources = (np.arange(1, num_sources + 1)[:, None] * batch_size + batch).reshape(-1)
+  targets = np.tile(batch, num_sources)
+  swap = np.repeat(later, batch_size)
+  return np.where(swap, targets, sources), np.where(swap, sources, targets)
+
+
+def _network_poses(model: EndoFASt3r, variables: dict, frames_aug: jnp.ndarray,
+                   rng: jax.Array, later: np.ndarray) -> jnp.ndarray:
   """T_f [n, B, 4, 4] = pose(view1 = f, view2 = 0), or pose(0, f)⁻¹ for the ``later`` sources,
-  all sources in one call."""
-  n, batch_size = sources_aug.shape[:2]
-  view1, view2 = sources_aug, jnp.broadcast_to(target_aug, sources_aug.shape)
-  if later.any():
-    swap = later[:, None, None, None, None]
-    view1, view2 = jnp.where(swap, view2, view1), jnp.where(swap, view1, view2)
-  poses = model.apply(variables, _merge(view1), _merge(view2), train=True,
-                      method=EndoFASt3r.relative_pose, rngs={'dropout': rng})
+  all sources in one call that encodes each of the B·F frames once."""
+  batch_size, num_frames = frames_aug.shape[:2]
+  n = num_frames - 1
+  first, second = _pose_pairs(n, batch_size, later)
+  poses = model.apply(variables, _merge(jnp.moveaxis(frames_aug, 1, 0)), first, second,
+                      train=True, method=EndoFASt3r.relative_poses, rngs={'dropout': rng})
   poses = poses.reshape(n, batch_size, 4, 4)
   if later.any():
     poses = jnp.where(later[:, None, None, None], geometry.invert_pose(poses), poses)
@@ -363,8 +373,10 @@ def main_phase_loss(params: Params, batch_stats: Params, batch: dict, rng: jax.A
   appearance flow trained, optical flow in eval mode) and :func:`main_phase_objective`.
 
   T_f = pose(view1 = f, view2 = 0), used directly as cam_T_cam for both sources (no inversion
-  for f = −1). The pose network sees all sources in one call (it has no batch statistics, so
-  this equals one call per source).
+  for f = −1). The pose network sees all sources in one call that encodes each distinct frame
+  once (it has no batch statistics and its encoder acts on each image alone, so this equals
+  one call per source; with MoRA dropout the target's encoder pass, and so its dropout mask,
+  is shared by its pairs).
 
   ``loss_cfg.pose_input_order = 'temporal'`` is Monodepth2's convention instead: the earlier
   frame is always view 1, T_f = pose(f, 0) for f < 0 and pose(0, f)⁻¹ for f > 0, so that one
@@ -381,13 +393,12 @@ def main_phase_loss(params: Params, batch_stats: Params, batch: dict, rng: jax.A
   disps = model.apply(variables, frames_aug[:, 0], train=True, method=EndoFASt3r.disparities,
                       rngs={'dropout': depth_rng})
   _check_scales(loss_cfg, len(disps))
-  sources_aug = _sources(frames_aug)
-  n = sources_aug.shape[0]
+  n = frames.shape[1] - 1
   pose_source = loss_cfg.pose_source
   if pose_source == 'ground_truth':
     poses = _ground_truth_poses(batch, n, loss_cfg.ground_truth_translation_scale)
   elif pose_source == 'network':
-    poses = _network_poses(model, variables, sources_aug, frames_aug[:, 0], pose_rng,
+    poses = _network_poses(model, variables, frames_aug, pose_rng,
                            _later_sources(loss_cfg, frame_ids, n))
   else:
     raise ValueError(f"loss.pose_source must be 'network' or 'ground_truth', got {pose_source!r}")

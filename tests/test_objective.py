@@ -16,8 +16,9 @@ import pytest
 from scipy import ndimage
 
 from configs import default
-from endofast3r_jax import geometry, objective
+from endofast3r_jax import adapters, geometry, objective
 from endofast3r_jax.models.endofast3r import EndoFASt3r, build_model, init_variables
+from endofast3r_jax.models.reloc3r import Reloc3r
 from endofast3r_jax.models.flow import FlowNet
 from endofast3r_jax.models.resnet import BatchNorm
 
@@ -38,12 +39,13 @@ class TinyPose(nn.Module):
   base: tuple = ()
 
   @nn.compact
-  def __call__(self, view1, view2, train: bool = False):
-    feats = jnp.concatenate([view1, view2], -1).mean(axis=(1, 2))
+  def pair_poses(self, views, first, second, train: bool = False):
+    feats = jnp.concatenate([views[np.asarray(first)], views[np.asarray(second)]],
+                            -1).mean(axis=(1, 2))
     out = 1e-3 * nn.Dense(6, kernel_init=nn.initializers.zeros)(feats)
     T = geometry.pose_from_axis_angle(out[:, :3], out[:, 3:])
     base = jnp.asarray(self.base, jnp.float32) if self.base else jnp.eye(4)
-    return {'pose': T @ base, 'tokens': ()}
+    return {'pose': T @ base}
 
 
 class TinyFlow(nn.Module):
@@ -302,6 +304,73 @@ def test_ground_truth_pose_source_warps_with_the_batch_poses_and_leaves_the_pose
   with pytest.raises(ValueError, match='pose_source'):
     loss_fn(params)
 
+
+
+def _pair_api_network_poses(model, variables, frames_aug, rng, later):
+  """The main phase's poses before each frame was encoded once: the target broadcast into
+  view 2 of every (source, target) pair and the plain pair API (``Reloc3r.__call__``, which
+  runs the full decoder), 2·n·B encoder passes."""
+  sources = objective._sources(frames_aug)
+  n, batch_size = sources.shape[:2]
+  view1, view2 = sources, jnp.broadcast_to(frames_aug[:, 0], sources.shape)
+  swap = later[:, None, None, None, None]
+  view1, view2 = jnp.where(swap, view2, view1), jnp.where(swap, view1, view2)
+  poses = model.apply(variables, objective._merge(view1), objective._merge(view2),
+                      method=lambda m, a, b: m.pose(2 * a - 1, 2 * b - 1, train=True)['pose'],
+                      rngs={'dropout': rng}).reshape(n, batch_size, 4, 4)
+  return jnp.where(later[:, None, None, None], geometry.invert_pose(poses), poses)
+
+
+def _relative_errors(new, old) -> list[float]:
+  """‖new − old‖ / ‖old‖ of every leaf (‖new‖ where old is all zeros)."""
+  errors = []
+  for a, b in zip(jax.tree_util.tree_leaves(new), jax.tree_util.tree_leaves(old)):
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    norm = np.linalg.norm(b)
+    errors.append(float(np.linalg.norm(a - b) / (norm if norm else 1.0)))
+  return errors
+
+
+@pytest.mark.parametrize('order', ['reference', 'temporal'])
+def test_frames_encoded_once_give_the_pair_api_step(rng, monkeypatch, order):
+  """A DoMoRA Reloc3rX (random adapters, MoRA dropout off: its masks depend on the batch
+  layout) with each of the B·F frames encoded once and view 1's last decoder layer skipped:
+  the main phase's losses, metrics, outputs and gradients are those of the pair API."""
+  h, w, b = 96, 128, 2
+  config = default.get_config()
+  config.data.height, config.data.width = h, w
+  config.loss.pose_input_order = order
+  adapter = default.adapter_config('domora', (4, 4))
+  adapter.mora_dropout = 0.0
+  specs = adapters.block_specs(adapter, 64, 3 * 64)
+  pose = Reloc3r(enc_width=64, enc_depth=2, enc_heads=4, dec_width=64, dec_depth=2,
+                 dec_heads=4, head_width=32, head_output_scale=0.05,
+                 enc_adapters=specs, dec_adapters=specs)
+  model = EndoFASt3r(depth=TinyDepth(), pose=pose, optical_flow=TinyFlow('optical_flow'),
+                     appearance_flow=TinyFlow('appearance_flow'))
+  variables = init_variables(model, jax.random.PRNGKey(0), config)
+  params = dict(variables['params'])
+  params['pose'] = jax.tree_util.tree_map(
+      lambda x: x + jnp.asarray(rng.normal(size=x.shape) * 0.05, x.dtype), params['pose'])
+  batch = _batch(rng, b, h, w)
+
+  def step():
+    fn = lambda p: objective.main_phase_loss(p, variables['batch_stats'], batch,
+                                             jax.random.PRNGKey(3), model=model,
+                                             loss_cfg=config.loss)
+    return jax.jit(jax.value_and_grad(fn, has_aux=True))(params)
+
+  (loss, aux), grads = step()
+  monkeypatch.setattr(objective, '_network_poses', _pair_api_network_poses)
+  (loss_pairs, aux_pairs), grads_pairs = step()
+  assert np.abs(np.asarray(aux['outputs']['poses']) - np.eye(4)).max() > 1e-3
+  np.testing.assert_allclose(loss, loss_pairs, rtol=1e-6)
+  for name in aux_pairs['metrics']:
+    np.testing.assert_allclose(aux['metrics'][name], aux_pairs['metrics'][name], rtol=1e-6,
+                               err_msg=name)
+  assert max(_relative_errors(aux['outputs'], aux_pairs['outputs'])) <= 1e-6
+  assert max(_relative_errors(grads['pose'], grads_pairs['pose'])) <= 1e-6
+  assert max(_relative_errors(grads, grads_pairs)) <= 1e-6
 
 
 # ------------------------------------------------------------------------------------ reference

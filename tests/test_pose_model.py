@@ -77,6 +77,32 @@ def test_swapping_views_swaps_tokens(views, variables):
   np.testing.assert_allclose(np.asarray(a['tokens'][1]), np.asarray(b['tokens'][0]), atol=1e-6)
 
 
+def _flops(fn, *args) -> float:
+  cost = jax.jit(fn).lower(*args).compile().cost_analysis()
+  return float((cost[0] if isinstance(cost, (list, tuple)) else cost)['flops'])
+
+
+def test_pair_poses_encode_each_view_once_and_equal_the_pair_api(views, variables):
+  """Four pairs of three distinct views, each view encoded once: the poses and tokens of the
+  pair API on the gathered views. Without tokens (view 1's last decoder layer skipped) the
+  poses are the same, and XLA counts fewer FLOPs at each step."""
+  model = Reloc3r(head='reloc3r', **SMALLER)
+  distinct = jnp.concatenate([views[0], views[1][:1]])
+  first, second = (0, 1, 2, 0), (2, 2, 0, 1)
+  gathered = distinct[np.array(first)], distinct[np.array(second)]
+  pair_api = lambda v: model.apply(v, *gathered)
+  pairs = lambda tokens: lambda v: model.apply(v, distinct, first, second, tokens=tokens,
+                                               method=Reloc3r.pair_poses)
+  ref, full, lean = (jax.jit(f)(variables) for f in (pair_api, pairs(True), pairs(False)))
+  assert set(lean) == {'pose'}
+  for ours, expected in zip(full['tokens'], ref['tokens']):
+    np.testing.assert_allclose(np.asarray(ours), np.asarray(expected), atol=1e-6)
+  np.testing.assert_allclose(np.asarray(full['pose']), np.asarray(ref['pose']), atol=1e-6)
+  np.testing.assert_allclose(np.asarray(lean['pose']), np.asarray(full['pose']), atol=1e-6)
+  flops = [_flops(f, variables) for f in (pair_api, pairs(True), pairs(False))]
+  assert flops[0] > flops[1] > flops[2], flops
+
+
 def test_remat_gives_same_values_and_gradients(views, variables):
   plain = Reloc3r(head='reloc3r', **SMALLER)
   remat = Reloc3r(head='reloc3r', remat=True, **SMALLER)
@@ -112,3 +138,10 @@ def test_rejects_bad_inputs(views):
     jax.eval_shape(model.init, jax.random.PRNGKey(0), views[0][:, :30], views[1][:, :30])
   with pytest.raises(AssertionError):
     jax.eval_shape(model.init, jax.random.PRNGKey(0), views[0], views[1][:, :16])
+  pairs = lambda first, second: jax.eval_shape(
+      lambda: model.init(jax.random.PRNGKey(0), views[0], first, second,
+                         method=Reloc3r.pair_poses))
+  with pytest.raises(ValueError, match='out of range for 2 views'):
+    pairs((0, 2), (1, 0))
+  with pytest.raises(ValueError, match='equal-length'):
+    pairs((0, 1), (1,))

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import functools
 import logging
+from collections.abc import Sequence
 from typing import Any
 
 import flax.linen as nn
@@ -41,8 +42,9 @@ class EndoFASt3r(nn.Module):
   """Depth, pose, optical-flow and appearance-flow networks (see the module docstring).
 
   ``depth(images, train)`` must return 4 disparities (scale s: [B, H/2^s, W/2^s, 1] in (0, 1));
-  ``pose(view1, view2, train)`` a dict with 'pose' [B, 4, 4] mapping view-2 camera points into
-  view 1; ``pose_preprocess`` maps [0, 1] frames to the pose network's input;
+  ``pose.pair_poses(views, first, second, train)`` a dict with 'pose' [P, 4, 4] mapping the
+  camera points of views[second[p]] into views[first[p]] (:meth:`reloc3r.Reloc3r.pair_poses`);
+  ``pose_preprocess`` maps [0, 1] frames to the pose network's input;
   ``min_depth``/``max_depth`` are ``disp_to_depth``'s range.
   """
   depth: nn.Module
@@ -68,11 +70,20 @@ class EndoFASt3r(nn.Module):
                        f'{self.depth_input_normalization!r}')
     return tuple(self.depth(images01, train=train))
 
+  def relative_poses(self, frames01: jnp.ndarray, first: Sequence[int], second: Sequence[int],
+                     train: bool = False) -> jnp.ndarray:
+    """[P, 4, 4]: pair p's transform from frames01[second[p]]'s camera coordinates into
+    frames01[first[p]]'s, for distinct frames [M, H, W, 3] in [0, 1] and static pair indices;
+    each frame is preprocessed and encoded once."""
+    prep = self.pose_preprocess or (lambda x: 2.0 * x - 1.0)
+    return self.pose.pair_poses(prep(frames01), first, second, train=train)['pose']
+
   def relative_pose(self, view1_01: jnp.ndarray, view2_01: jnp.ndarray,
                     train: bool = False) -> jnp.ndarray:
     """[B, 4, 4] transform from view-2 camera coordinates into view-1 camera coordinates."""
-    prep = self.pose_preprocess or (lambda x: 2.0 * x - 1.0)
-    return self.pose(prep(view1_01), prep(view2_01), train=train)['pose']
+    batch = view1_01.shape[0]
+    return self.relative_poses(jnp.concatenate([view1_01, view2_01], axis=0), range(batch),
+                               range(batch, 2 * batch), train)
 
   def flow(self, source: jnp.ndarray, target: jnp.ndarray, train: bool = False,
            calls: int = 1) -> tuple[jnp.ndarray, ...]:

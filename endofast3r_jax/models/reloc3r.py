@@ -4,6 +4,9 @@
 and returns ``{'pose': T [B, 4, 4], 'tokens': (dec1_last, dec2_last)}`` where T maps view-2
 camera coordinates into view-1 camera coordinates (T_{2→1} = inv(c2w₁)·c2w₂, models.md
 §B.5).
+``Reloc3r().pair_poses(views, first, second)`` poses the pairs (views[first[p]],
+views[second[p]]) of a set of distinct views, each encoded once, and skips the work that only
+the tokens need (view 1's last decoder layer) unless ``tokens=True``.
 Heads:
 - ``reloc3r``: the original head (9-D rotation, SVD orthogonalisation with det +1);
 - ``reloc3rx``: Endo-FASt3r's head (axis-angle and translation, both ×0.001, Rodrigues;
@@ -198,37 +201,71 @@ class Reloc3r(nn.Module):
     x = nn.LayerNorm(epsilon=croco.LAYER_NORM_EPS, dtype=self.dtype, name='enc_norm')(x)
     return x, positions
 
-  def decode(self, feat1: jnp.ndarray, feat2: jnp.ndarray, positions: np.ndarray,
-             train: bool = False) -> tuple[jnp.ndarray, jnp.ndarray]:
-    """Symmetric decoder, shared weights: layer l maps (f1, f2) → (blk(f1, f2), blk(f2, f1))."""
+  def decode(self, x1: jnp.ndarray, x2: jnp.ndarray, positions: np.ndarray, train: bool = False,
+             view1_last: bool = True) -> tuple[jnp.ndarray | None, jnp.ndarray]:
+    """Symmetric decoder, shared weights, on ``decoder_embed``-ed tokens: layer l maps
+    (x1, x2) → (blk(x1, x2), blk(x2, x1)); then dec_norm.
+
+    ``view1_last=False`` skips view 1's update in the last layer, which only its own tokens
+    would use (the head reads view 2): returns ``(None, dec2)``, dec2 unchanged.
+    """
     block = (nn.remat(croco.DecoderBlock, static_argnums=(5,)) if self.remat
              else croco.DecoderBlock)
-    embed = nn.Dense(self.dec_width, dtype=self.dtype, kernel_init=croco.dense_kernel_init,
-                     name='decoder_embed')
-    batch = feat1.shape[0]
-    # Both sides of a layer run as one batch: x = [f1; f2] attends to memory [f2; f1].
-    x = embed(jnp.concatenate([feat1, feat2], axis=0))
+    batch = x1.shape[0]
+    # Both sides of a layer run as one batch: x = [x1; x2] attends to memory [x2; x1].
+    x = jnp.concatenate([x1, x2], axis=0)
     for i in range(self.dec_depth):
-      memory = jnp.concatenate([x[batch:], x[:batch]], axis=0)
-      x = block(self.dec_heads, self.mlp_ratio,
-                self._adapter(self.dec_adapters, i, self.dec_depth, 'decoder'), self.rope_base,
-                self.dtype, name=f'dec_blocks_{i}')(x, memory, positions, positions, train)
+      layer = block(self.dec_heads, self.mlp_ratio,
+                    self._adapter(self.dec_adapters, i, self.dec_depth, 'decoder'),
+                    self.rope_base, self.dtype, name=f'dec_blocks_{i}')
+      if i == self.dec_depth - 1 and not view1_last:
+        x = layer(x[batch:], x[:batch], positions, positions, train)
+      else:
+        x = layer(x, jnp.concatenate([x[batch:], x[:batch]], axis=0), positions, positions,
+                  train)
     x = nn.LayerNorm(epsilon=croco.LAYER_NORM_EPS, dtype=self.dtype, name='dec_norm')(x)
-    return x[:batch], x[batch:]
+    return (x[:batch], x[batch:]) if view1_last else (None, x)
 
   @nn.compact
-  def __call__(self, view1: jnp.ndarray, view2: jnp.ndarray,
-               train: bool = False) -> dict[str, Any]:
-    chex.assert_rank([view1, view2], 4)
-    chex.assert_equal_shape([view1, view2])
-    chex.assert_axis_dimension(view1, 3, 3)
-    batch, height, width, _ = view1.shape
-    feats, positions = self.encode(jnp.concatenate([view1, view2], axis=0), train)
-    dec1, dec2 = self.decode(feats[:batch], feats[batch:], positions, train)
+  def pair_poses(self, views: jnp.ndarray, first: Sequence[int], second: Sequence[int],
+                 train: bool = False, tokens: bool = False) -> dict[str, Any]:
+    """Poses of the pairs (views[first[p]], views[second[p]]) of ``M`` distinct views
+    ``[M, H, W, 3]`` in [-1, 1], each view encoded and embedded once (the encoder and
+    ``decoder_embed`` act on each image alone).
+
+    ``first`` / ``second``: static indices of view 1 / view 2 of each of the P pairs. Returns
+    ``{'pose': [P, 4, 4]}`` (T_{2→1} of each pair) and, with ``tokens``, ``'tokens'``:
+    (dec1_last, dec2_last) [P, N, dec_width]; without, view 1's last decoder layer is skipped.
+    """
+    chex.assert_rank(views, 4)
+    chex.assert_axis_dimension(views, 3, 3)
+    first, second = np.asarray(first, np.int32), np.asarray(second, np.int32)
+    if first.shape != second.shape or first.ndim != 1:
+      raise ValueError(f'Reloc3r.pair_poses: first {first.shape} and second {second.shape} '
+                       'must be equal-length index lists')
+    indices = np.concatenate([first, second])
+    if indices.size and (indices.min() < 0 or indices.max() >= views.shape[0]):
+      raise ValueError(f'Reloc3r.pair_poses: pair indices out of range for {views.shape[0]} '
+                       'views')
+    _, height, width, _ = views.shape
+    feats, positions = self.encode(views, train)
+    embedded = nn.Dense(self.dec_width, dtype=self.dtype, kernel_init=croco.dense_kernel_init,
+                        name='decoder_embed')(feats)
+    dec1, dec2 = self.decode(embedded[first], embedded[second], positions, train,
+                             view1_last=tokens)
     grid = (height // self.patch_size, width // self.patch_size)
     pose = PoseHead(self.head, self.head_width, output_scale=self.head_output_scale,
                     name='head')(dec2, grid)
-    return {'pose': pose, 'tokens': (dec1, dec2)}
+    return {'pose': pose, 'tokens': (dec1, dec2)} if tokens else {'pose': pose}
+
+  def __call__(self, view1: jnp.ndarray, view2: jnp.ndarray,
+               train: bool = False) -> dict[str, Any]:
+    """The plain pair API: pose and last decoder tokens of (view1[b], view2[b])."""
+    chex.assert_rank([view1, view2], 4)
+    chex.assert_equal_shape([view1, view2])
+    batch = view1.shape[0]
+    return self.pair_poses(jnp.concatenate([view1, view2], axis=0), np.arange(batch),
+                           np.arange(batch, 2 * batch), train, tokens=True)
 
 
 def pose_model_from_config(pose_cfg: Any, dtype: jnp.dtype = jnp.float32,

@@ -12,7 +12,6 @@ test runs the full-size model of configs/scared.py.
 """
 
 import copy
-import math
 import shutil
 
 import jax
@@ -32,7 +31,8 @@ from endofast3r_jax.models import endofast3r as model_lib  # noqa: E402
 from endofast3r_jax.weights import common  # noqa: E402
 from endofast3r_jax.weights import endofast3r as released  # noqa: E402
 from endofast3r_jax.weights.errors import CheckpointError  # noqa: E402
-from tests.pose_torch_reference import TorchReloc3r, randomize_  # noqa: E402
+from tests.pose_torch_reference import (TorchDoRA, TorchReloc3r, TorchVectorMoRA,  # noqa: E402
+                                        randomize_, train_adapters_)
 from tests.test_flow_nets import (_hf_resnet18, _hf_to_torchvision, _reference_state_dict,  # noqa: E402
                                   _TorchDecoder)
 
@@ -44,66 +44,9 @@ POSE_SIZE = (64, 80)  # 4 x 5 patches in the reduced test
 
 
 # ------------------------------------------------------------------ the reference's wrappers
-class TorchDoRA(nn.Module):
-  """§2.1: W = weight_m (weight_v + s B A) / ||weight_v + s B A||_row, s = 1; y = x Wᵀ + bias."""
-
-  def __init__(self, linear: nn.Linear, rank: int):
-    super().__init__()
-    w0 = linear.weight.detach()
-    self.weight_m = nn.Parameter(torch.linalg.norm(w0, dim=1, keepdim=True))
-    self.weight_v = nn.Parameter(w0.clone(), requires_grad=False)
-    self.bias = nn.Parameter(linear.bias.detach().clone())
-    self.lora_A = nn.Parameter(torch.empty(rank, w0.shape[1]))
-    self.lora_B = nn.Parameter(torch.zeros(w0.shape[0], rank))
-    nn.init.kaiming_uniform_(self.lora_A, a=math.sqrt(5))
-
-  def forward(self, x: torch.Tensor) -> torch.Tensor:
-    v = self.weight_v + self.lora_B @ self.lora_A
-    return F.linear(x, self.weight_m / torch.linalg.norm(v, dim=1, keepdim=True) * v, self.bias)
-
-
-class TorchVectorMoRA(nn.Module):
-  """§2.2, type 6: base(x) + f_decomp(M f_comp(x)); wrap-pad, RoPE per chunk, truncate / tile.
-  (Dropout acts only in training; these are evaluation calls.)"""
-
-  def __init__(self, base_layer: nn.Module, rank: int):
-    super().__init__()
-    self.base_layer = base_layer
-    self.r = rank
-    self.lora_A = nn.Linear(rank, rank, bias=False)
-    nn.init.zeros_(self.lora_A.weight)
-
-  def forward(self, x: torch.Tensor) -> torch.Tensor:
-    out_f, in_f = self.base_layer.weight_v.shape
-    r, n = self.r, -(-in_f // self.r)
-    c = torch.cat([x, x[..., :n * r - in_f]], dim=-1).reshape(*x.shape[:-1], n, r)
-    inv_freq = 1.0 / (10000 ** (torch.arange(0, r, 2).float() / r))
-    angles = torch.outer(torch.arange(n).float(), inv_freq)
-    emb = torch.cat([angles, angles], dim=-1)
-    c = c * emb.cos() + torch.cat([-c[..., r // 2:], c[..., :r // 2]], dim=-1) * emb.sin()
-    y = self.lora_A(c).reshape(*x.shape[:-1], n * r)
-    y = torch.cat([y] * -(-out_f // y.shape[-1]), dim=-1)[..., :out_f]
-    return self.base_layer(x) + y
-
-
 def domora(linear: nn.Linear, rank: int) -> TorchVectorMoRA:
   """The reference's order: DoRAInitializer first, then VectorMoRAInitializer around it."""
   return TorchVectorMoRA(TorchDoRA(linear, rank), rank)
-
-
-def train_adapters_(model: nn.Module, seed: int) -> None:
-  """'Trained' adapters: random lora_A, lora_B, M; weight_m and bias away from their init."""
-  gen = torch.Generator().manual_seed(seed)
-  randn = lambda t, s: s * torch.randn(t.shape, generator=gen)
-  with torch.no_grad():
-    for module in model.modules():
-      if isinstance(module, TorchDoRA):
-        module.lora_A.normal_(0, 0.5 / math.sqrt(module.lora_A.shape[1]), generator=gen)
-        module.lora_B.copy_(randn(module.lora_B, 0.05))
-        module.weight_m.mul_(1 + randn(module.weight_m, 0.1))
-        module.bias.add_(randn(module.bias, 0.05))
-      elif isinstance(module, TorchVectorMoRA):
-        module.lora_A.weight.copy_(randn(module.lora_A.weight, 0.3 / module.r))
 
 
 # ------------------------------------------------------------------ depth: Endo_FASt3r_depth

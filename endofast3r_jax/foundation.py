@@ -144,8 +144,8 @@ def depth_batch(data: list[Sequence_], batch: int,
       image, depth = image[:, ::-1], depth[:, ::-1]
     xs.append(image)
     ds.append(depth)
-  mean, std = np.asarray(depth_anything.IMAGENET_MEAN), np.asarray(depth_anything.IMAGENET_STD)
-  return ((np.stack(xs) - mean) / std).astype(np.float32), np.stack(ds).astype(np.float32)
+  return (depth_anything.imagenet_normalize(np.stack(xs)).astype(np.float32),
+          np.stack(ds).astype(np.float32))
 
 
 def pose_batch(data: list[Sequence_], batch: int,
@@ -243,12 +243,11 @@ def train_depth(model, data, val, *, steps: int, batch: int, learning_rate: floa
 
 def evaluate_depth(model, params, val: list[Sequence_]) -> dict:
   """Median-scaled AbsRel on every 5th val frame (the demo's eval protocol)."""
-  mean, std = np.asarray(depth_anything.IMAGENET_MEAN), np.asarray(depth_anything.IMAGENET_STD)
   preds, gts = [], []
   apply = jax.jit(lambda x: predict_disparity(model, params, x))
   for seq in val:
     for n in range(0, len(seq.frames), synthetic.EVAL_STRIDE):
-      x = ((seq.frames[n][None] - mean) / std).astype(np.float32)
+      x = depth_anything.imagenet_normalize(seq.frames[n][None]).astype(np.float32)
       preds.append(np.maximum(np.asarray(apply(x))[0], 1e-3))
       gts.append(seq.depth[n])
   metrics = depth_metrics.evaluate_depth(preds, gts)
@@ -266,10 +265,10 @@ def train_pose(model, data, val, *, steps: int, batch: int, learning_rate: float
 
   params = _fit(loss_fn, params, lambda rng: pose_batch(data, batch, rng), steps,
                 learning_rate, seed, log, 'pose')
-  return params, evaluate_pose(model, params, val, seed)
+  return params, evaluate_pose(model, params, val)
 
 
-def evaluate_pose(model, params, val: list[Sequence_], seed: int) -> dict:
+def evaluate_pose(model, params, val: list[Sequence_]) -> dict:
   """Median rotation and translation-direction errors (degrees) on val pairs one frame apart,
   and the translation error of a constant forward motion (0, 0, 1) beside them."""
   apply = jax.jit(lambda a, b: model.apply({'params': params}, a, b)['pose'])

@@ -139,6 +139,12 @@ def zero_shot_input_size(height: int, width: int, input_size: int = 518,
   return constrain(scale * height), constrain(scale * width)
 
 
+def imagenet_normalize(image_rgb01):
+  """DA V2's input normalisation of [..., 3] RGB in [0, 1] (numpy or jax arrays)."""
+  return (image_rgb01 - np.asarray(IMAGENET_MEAN, np.float32)) / np.asarray(IMAGENET_STD,
+                                                                             np.float32)
+
+
 def preprocess_for_depth_anything(image_rgb01: np.ndarray, input_size: int = 518) -> np.ndarray:
   """Zero-shot input of the original repository: [H,W,3] RGB in [0,1] -> [1,h,w,3] float32.
 

@@ -63,8 +63,7 @@ class EndoFASt3r(nn.Module):
     'imagenet' applies Depth Anything V2's own input normalisation first (docs/depth.md).
     """
     if self.depth_input_normalization == 'imagenet':
-      images01 = ((images01 - jnp.asarray(depth_anything.IMAGENET_MEAN))
-                  / jnp.asarray(depth_anything.IMAGENET_STD))
+      images01 = depth_anything.imagenet_normalize(images01)
     elif self.depth_input_normalization != 'none':
       raise ValueError(f'model.depth.input_normalization must be none or imagenet, got '
                        f'{self.depth_input_normalization!r}')

@@ -7,7 +7,8 @@ pipeline) at test widths through ``train_and_evaluate``, in subprocesses (tests/
   run's;
 - 2 simulated devices give the 1-device step (losses and parameters within 1e-5).
 
-The runs share one persistent compilation cache, so the resumed run does not compile again.
+The runs share one persistent compilation cache, so the resumed run does not compile again;
+the 2-device run starts first and compiles beside the 1-device runs (XLA compiles on one core).
 """
 
 import csv
@@ -51,13 +52,28 @@ def data_root(tmp_path_factory):
   return str(root)
 
 
-def _run(workdir, data_root, env, **overrides):
+def _start(workdir, data_root, env, **overrides) -> tuple[subprocess.Popen, str]:
+  """The run in the background and its log (a file: a full pipe would block the run)."""
   args = [sys.executable, SCRIPT, str(workdir), data_root] + [
       f'{k}={json.dumps(v)}' for k, v in overrides.items()]
-  proc = subprocess.run(args, env=env, capture_output=True, text=True, timeout=1200)
+  log_path = os.path.join(workdir, 'run.log')
+  with open(log_path, 'w') as log:
+    return subprocess.Popen(args, env=env, stdout=log, stderr=subprocess.STDOUT), log_path
+
+
+def _wait(run: tuple[subprocess.Popen, str]) -> str:
+  """The finished run's log; a failed run raises with its end."""
+  proc, log_path = run
+  proc.wait(timeout=1200)
+  with open(log_path) as f:
+    log = f.read()
   if proc.returncode:
-    raise AssertionError(f'real-task run failed ({proc.returncode}):\n{proc.stderr[-4000:]}')
-  return proc
+    raise AssertionError(f'real-task run failed ({proc.returncode}):\n{log[-4000:]}')
+  return log
+
+
+def _run(workdir, data_root, env, **overrides) -> str:
+  return _wait(_start(workdir, data_root, env, **overrides))
 
 
 def _params(workdir, step):
@@ -70,7 +86,19 @@ def _train_rows(workdir):
 
 
 @pytest.fixture(scope='module')
-def two_steps(tmp_path_factory, data_root, env):
+def two_device_run(tmp_path_factory, data_root, env):
+  """(workdir, the running process) of one step on 2 simulated devices, started first."""
+  workdir = tmp_path_factory.mktemp('two_devices')
+  env2 = dict(env, XLA_FLAGS='--xla_force_host_platform_device_count=2')
+  run = _start(workdir, data_root, env2)
+  yield workdir, run
+  if run[0].poll() is None:
+    run[0].kill()
+    run[0].wait()
+
+
+@pytest.fixture(scope='module')
+def two_steps(tmp_path_factory, data_root, env, two_device_run):
   """1 device, 2 steps from random init; then step 2 again, resumed from the step-1 checkpoint.
 
   Returns (workdir, flat params {'initial', 1, 2, 'resumed'}, the uninterrupted run's train rows
@@ -124,12 +152,11 @@ def test_resumed_step_is_bitwise_the_uninterrupted_one(two_steps):
   assert resumed == rows  # every logged loss and metric of step 2, digit for digit
 
 
-def test_two_devices_match_one_device(two_steps, tmp_path, data_root, env):
+def test_two_devices_match_one_device(two_steps, two_device_run):
   _, params, rows = two_steps
-  env2 = dict(env, XLA_FLAGS='--xla_force_host_platform_device_count=2')
-  proc = _run(tmp_path, data_root, env2)
-  assert 'data mesh: 2 devices' in proc.stderr
-  one, two = rows[0], _train_rows(tmp_path)[0]
+  workdir, run = two_device_run
+  assert 'data mesh: 2 devices' in _wait(run)
+  one, two = rows[0], _train_rows(workdir)[0]
   assert one['step'] == two['step'] == '1'
   for col in ('flow/loss', 'main/loss', 'main/reprojection', 'flow/grad_norm', 'main/grad_norm'):
     np.testing.assert_allclose(float(two[col]), float(one[col]), rtol=1e-5, err_msg=col)
@@ -137,7 +164,7 @@ def test_two_devices_match_one_device(two_steps, tmp_path, data_root, env):
   # update: Adam's first step is lr * g / (|g| + eps), about lr * sign(g), so reduction-order
   # noise in a gradient element near zero moves that one parameter by up to ~lr (seen: 1.6e-5
   # on one of 576), while the update as a whole must agree.
-  got = _params(tmp_path, 1)
+  got = _params(workdir, 1)
   diff = np.sqrt(sum(np.sum((got[k] - v) ** 2) for k, v in params[1].items()))
   update = np.sqrt(sum(np.sum((v - params['initial'][k]) ** 2) for k, v in params[1].items()))
   assert set(got) == set(params[1])

@@ -49,6 +49,9 @@ DEPTH_FILE = 'depth_anything_v2_mini.safetensors'
 POSE_FILE = 'reloc3r_mini.safetensors'
 RECORD_FILE = 'foundation.json'
 MAX_GAP = 10  # frames between the two views of a pose pair
+# The median relative disparity that the exported depth model is scaled to (docs/training.md,
+# "The embedded demo"): where the Endo-FASt3r sigmoid that re-reads the head still responds.
+OUTPUT_MEDIAN = 1.2
 CONSTANT_FORWARD = np.array([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 1], [0, 0, 0, 1]], np.float64)
 
 
@@ -238,7 +241,28 @@ def train_depth(model, data, val, *, steps: int, batch: int, learning_rate: floa
 
   params = _fit(loss_fn, params, lambda rng: depth_batch(data, batch, rng), steps,
                 learning_rate, seed, log, 'depth')
+  params = fix_output_scale(model, params, data)
   return params, evaluate_depth(model, params, val)
+
+
+def fix_output_scale(model, params: dict, data: list[Sequence_],
+                     median: float = OUTPUT_MEDIAN) -> dict:
+  """``params`` with the last conv scaled so that the median disparity over every 5th frame of
+  ``data`` is ``median``.
+
+  A relative model's scale is free: its loss and the zero-shot protocol (median scaling) ignore
+  it, and ReLU(a·z) = a·ReLU(z) for a > 0, so the zero-shot depth is unchanged. The scale that
+  pretraining drifts to (a median near 17) saturates the sigmoid that Endo-FASt3r puts on the
+  same head: every pixel then reads as the minimum depth.
+  """
+  apply = jax.jit(lambda x: predict_disparity(model, params, x))
+  frames = np.concatenate([seq.frames[::synthetic.EVAL_STRIDE] for seq in data])
+  disparity = np.concatenate([
+      np.asarray(apply(depth_anything.imagenet_normalize(frames[i:i + 8]).astype(np.float32)))
+      for i in range(0, len(frames), 8)])
+  factor = median / float(np.median(disparity))
+  conv3 = {k: v * factor for k, v in params['head']['conv3'].items()}
+  return {**params, 'head': {**params['head'], 'conv3': conv3}}
 
 
 def evaluate_depth(model, params, val: list[Sequence_]) -> dict:
@@ -338,7 +362,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     model = depth_network(config.model.depth)
     params, metrics = train_depth(model, train, val, steps=args.depth_steps, **common)
     write_safetensors(out / DEPTH_FILE, da_weights.depth_anything_state_dict(params), metrics)
-    record['depth'] = {**source, 'steps': args.depth_steps, 'val': metrics}
+    record['depth'] = {**source, 'steps': args.depth_steps, 'output_median': OUTPUT_MEDIAN,
+                       'val': metrics}
     print(f'wrote {out / DEPTH_FILE}: val {metrics}')
   if args.only in (None, 'pose'):
     model = pose_network(config.model.pose)

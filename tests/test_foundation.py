@@ -200,6 +200,36 @@ def test_pose_batch_gives_both_views_the_same_lighting_change(rng):
   assert len({float(v.mean()) for v in v1}) == len(v1)  # a fresh change per sample
 
 
+# ---------------------------------------------------------------- the exported scale
+
+def test_fixed_output_scale_scales_only_the_last_conv_and_keeps_the_zero_shot_depth(rng):
+  """The export's scale: median disparity OUTPUT_MEDIAN over the frames, the disparity itself
+  a scaled copy (so median-scaled zero-shot depth is unchanged), every other leaf untouched."""
+  cfg = demo.get_config().model.depth
+  cfg.width, cfg.depth, cfg.num_heads = 32, 2, 2
+  cfg.features, cfg.out_channels, cfg.out_indices = 8, (8, 8, 16, 16), (0, 1, 1, 1)
+  model = foundation.depth_network(cfg)
+  frames = rng.uniform(0.0, 1.0, (12, 56, 70, 3)).astype(np.float32)
+  data = [foundation.Sequence_(frames, np.ones(frames.shape[:3], np.float32), np.eye(4)[None])]
+  params = model.init(jax.random.PRNGKey(0), jnp.zeros((1, 56, 70, 3)))['params']
+  params = jax.tree_util.tree_map(lambda x: x + 0.05 * rng.normal(size=x.shape), params)
+  params['head']['conv3']['bias'] = jnp.abs(params['head']['conv3']['bias']) + 0.5
+
+  fixed = foundation.fix_output_scale(model, params, data, median=0.7)
+  x = depth_anything.imagenet_normalize(frames[::5]).astype(np.float32)
+  before = np.asarray(foundation.predict_disparity(model, params, x))
+  after = np.asarray(foundation.predict_disparity(model, fixed, x))
+  assert np.median(before) > 0 and before.std() > 0
+  np.testing.assert_allclose(np.median(after), 0.7, rtol=1e-5)
+  # atol: float32 cancellation in conv3's sum where the disparity is near ReLU's zero
+  np.testing.assert_allclose(after, before * (0.7 / np.median(before)), rtol=1e-5,
+                             atol=1e-6 * after.max())
+  old, new = (traverse_util.flatten_dict(t, sep='/') for t in (params, fixed))
+  assert old.keys() == new.keys()
+  changed = [k for k in old if not np.array_equal(old[k], new[k])]
+  assert sorted(changed) == ['head/conv3/bias', 'head/conv3/kernel']
+
+
 # ---------------------------------------------------------------- the shipped checkpoints
 
 def _flax_layout(path, tensor, transposed_conv=False):

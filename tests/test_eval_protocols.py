@@ -6,6 +6,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from endofast3r_jax.data import hamlyn
+from endofast3r_jax.data import images
+from endofast3r_jax.data import stereomis
 from endofast3r_jax.evaluation import exports
 from endofast3r_jax.evaluation import protocols
 from endofast3r_jax.evaluation.protocols import Predictor
@@ -43,11 +46,12 @@ def test_hamlyn_enumeration_crop_and_metrics(tmp_path, rng):
       g = g[(g > 1e-3) & (g < 150)]
       expected.append(np.mean(np.abs(g - np.median(g)) / g))
   (tmp_path / 'calibration').mkdir()  # ignored: holds no image01
-  samples = protocols.hamlyn_samples(str(tmp_path))
-  assert [(s[0], s[1].name) for s in samples] == [
-      ('rectified01', '0000000000.jpg'), ('rectified01', '0000000001.jpg'),
-      ('rectified14', '0000000000.jpg'), ('rectified14', '0000000001.jpg')]
-  image, gt = protocols.load_hamlyn_sample(*samples[2], 16, 20)
+  lines = hamlyn.enumerate_frames(tmp_path)
+  assert [(l.folder, l.frame) for l in lines] == [
+      ('rectified01', 0), ('rectified01', 1), ('rectified14', 0), ('rectified14', 1)]
+  data = hamlyn.HamlynDataset(tmp_path, lines, (0,), 16, 20, resize=images.resize_lanczos)
+  (image,), _ = data.frames(2)
+  gt = data.depth(2)
   assert image.shape == (16, 20, 3) and gt.shape == (28, 410)
   res = protocols.hamlyn_depth(Predictor('const', depth=_constant_depth), _config(tmp_path),
                                log=lambda _: None)
@@ -65,7 +69,7 @@ def test_stereomis_gt_conversion_and_ate(tmp_path, rng):
   exports.write_tum(str(seq / 'groundtruth.txt'), c2w, timestamps=np.arange(1, n + 1))
   for k in range(3, 10):  # frame k is a flat image of grey level 20 k
     cv2.imwrite(str(seq / 'video_frames' / f'{k:06d}l.png'), np.full((32, 40, 3), 20 * k, np.uint8))
-  gt = protocols.stereomis_gt_relative(str(seq / 'groundtruth.txt'), 3, 9)
+  gt = stereomis.relative_poses(stereomis.read_groundtruth(seq / 'groundtruth.txt'), 3, 9)
   # G_n = C_n^-1 C_n+1 with translations in mm; frame n is line n.
   c_mm = c2w.copy()
   c_mm[:, :3, 3] *= 1000.0

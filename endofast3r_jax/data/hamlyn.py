@@ -49,6 +49,8 @@ def sequence_number(folder: str) -> int:
 def enumerate_frames(root: str | os.PathLike[str]) -> list[SplitLine]:
   """EndoDAC's frame set: every left frame with its right image and both depth maps."""
   root = pathlib.Path(root)
+  if not root.is_dir():
+    raise DataError(f'Hamlyn root {root} is not a folder')
   lines = []
   for seq in sorted(p for p in root.iterdir() if (p / 'image01').is_dir()):
     for image in sorted((seq / 'image01').glob('*.jpg')):
@@ -91,15 +93,21 @@ def _cropped_size(folder: str, size: tuple[int, int]) -> tuple[int, int]:
 
 
 class HamlynDataset:
-  """Samples ``frames`` [F, H, W, 3], ``K``/``K_inv`` (per sequence) and ``depth_gt`` [h, w]."""
+  """Samples ``frames`` [F, H, W, 3], ``K``/``K_inv`` (per sequence) and ``depth_gt`` [h, w].
+
+  ``resize`` maps a cropped frame to the network size (:func:`images.resize_lanczos` for
+  EndoDAC's evaluation).
+  """
 
   def __init__(self, root: str | os.PathLike[str], lines: Sequence[SplitLine],
-               frame_ids: Sequence[int], height: int, width: int, with_depth: bool = False):
+               frame_ids: Sequence[int], height: int, width: int, with_depth: bool = False,
+               resize: images.Resize = images.resize):
     self.root = pathlib.Path(root)
     self.lines = list(lines)
     self.frame_ids = tuple(frame_ids)
     self.height, self.width = int(height), int(width)
     self.with_depth = with_depth
+    self.resize = resize
     self._k: dict[tuple[str, tuple[int, int]], tuple[np.ndarray, np.ndarray]] = {}
 
   def __len__(self) -> int:
@@ -122,28 +130,39 @@ class HamlynDataset:
       self._k[key] = (k.astype(np.float32), np.linalg.inv(k).astype(np.float32))
     return self._k[key]
 
-  def load(self, index: int) -> dict[str, np.ndarray]:
+  def frames(self, index: int) -> tuple[np.ndarray, tuple[int, int]]:
+    """The line's frames [F, height, width, 3], cropped and resized, and their native (h, w)."""
     line = self.lines[index]
-    seq = self.root / line.folder
     frames, size = [], None
     for offset in self.frame_ids:
-      path = seq / 'image01' / f'{line.frame + offset:010d}.jpg'
+      path = self.root / line.folder / 'image01' / f'{line.frame + offset:010d}.jpg'
       image = images.read_rgb(path, line.where)
       if size is not None and image.shape[:2] != size:
         raise DataError(f'{path}: image is {image.shape[0]}x{image.shape[1]}, the sample\'s '
                         f'first frame is {size[0]}x{size[1]} (split line {line.where})')
       size = image.shape[:2]
-      frames.append(images.resize(_crop(image, line.folder, path, line.where), self.height,
-                                  self.width))
-    k, k_inv = self.intrinsics(line.folder, _cropped_size(line.folder, size))
-    sample = {'frames': np.stack(frames), 'K': k.copy(), 'K_inv': k_inv.copy()}
+      frames.append(self.resize(_crop(image, line.folder, path, line.where), self.height,
+                                self.width))
+    return np.stack(frames), size
+
+  def depth(self, index: int, image_size: tuple[int, int] | None = None) -> np.ndarray:
+    """The line's GT depth [h, w] in mm, cropped like its image; ``image_size``, when given,
+    is the native size the map must have."""
+    line = self.lines[index]
+    path = self.root / line.folder / 'depth01' / f'{line.frame:010d}.png'
+    depth = images.read_uint16_depth(path, 1.0, line.where)
+    if image_size is not None and depth.shape != image_size:
+      raise DataError(f'{path}: depth is {depth.shape}, its image {image_size} '
+                      f'(split line {line.where})')
+    return _crop(depth, line.folder, path, line.where)
+
+  def load(self, index: int) -> dict[str, np.ndarray]:
+    folder = self.lines[index].folder
+    frames, size = self.frames(index)
+    k, k_inv = self.intrinsics(folder, _cropped_size(folder, size))
+    sample = {'frames': frames, 'K': k.copy(), 'K_inv': k_inv.copy()}
     if self.with_depth:
-      dpath = seq / 'depth01' / f'{line.frame:010d}.png'
-      depth = images.read_uint16_depth(dpath, 1.0, line.where)
-      if depth.shape != size:
-        raise DataError(f'{dpath}: depth is {depth.shape}, its image {size} '
-                        f'(split line {line.where})')
-      sample['depth_gt'] = _crop(depth, line.folder, dpath, line.where)
+      sample['depth_gt'] = self.depth(index, size)
     return sample
 
 

@@ -9,15 +9,19 @@ when enlarging. The two differ from LANCZOS by a few grey levels on sharp edges 
 from __future__ import annotations
 
 import os
+from typing import Callable
 
 import cv2
 import numpy as np
+from PIL import Image
 
 from endofast3r_jax.data.errors import DataError
 
 # The aspect ratio may differ from the target's by this much before a frame counts as the
 # wrong size: a different aspect would silently change the intrinsics.
 ASPECT_TOLERANCE = 0.02
+
+Resize = Callable[[np.ndarray, int, int], np.ndarray]
 
 
 def _context(where: str) -> str:
@@ -53,6 +57,12 @@ def resize(image: np.ndarray, height: int, width: int) -> np.ndarray:
   if interpolation == cv2.INTER_CUBIC:
     out = np.clip(out, 0.0, 1.0)
   return out.reshape(height, width, *image.shape[2:])
+
+
+def resize_lanczos(image: np.ndarray, height: int, width: int) -> np.ndarray:
+  """The reference's resize: PIL LANCZOS of the 8-bit RGB [h, w, 3] image, aspect not kept."""
+  pil = Image.fromarray(np.rint(image * 255.0).astype(np.uint8))
+  return np.asarray(pil.resize((width, height), Image.LANCZOS), np.float32) / 255.0
 
 
 def load_frame(path: str | os.PathLike[str], height: int, width: int, where: str = '',

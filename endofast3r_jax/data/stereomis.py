@@ -27,13 +27,14 @@ import argparse
 import configparser
 import os
 import pathlib
-from typing import Sequence
+from typing import Iterator, Sequence
 
 import cv2
 import numpy as np
 
 from endofast3r_jax.data import images
 from endofast3r_jax.data import splits as splits_lib
+from endofast3r_jax.data import video as video_lib
 from endofast3r_jax.data.errors import DataError
 from endofast3r_jax.data.splits import SplitLine
 
@@ -86,11 +87,11 @@ def read_groundtruth(path: str | os.PathLike[str]) -> np.ndarray:
 
 
 def relative_poses(cam_to_world: np.ndarray, first: int = FIRST, last: int = LAST) -> np.ndarray:
-  """G_n = C_n⁻¹·C_{n+1} for 1-based frames n = first … last − 1, float32 [last − first, 4, 4]."""
+  """G_n = C_n⁻¹·C_{n+1} for 1-based frames n = first … last − 1, [last − first, 4, 4]."""
   if last > len(cam_to_world):
     raise DataError(f'groundtruth has {len(cam_to_world)} poses, frame {last} needs more')
   c = cam_to_world[first - 1:last]
-  return (np.linalg.inv(c[:-1]) @ c[1:]).astype(np.float32)
+  return np.linalg.inv(c[:-1]) @ c[1:]
 
 
 def read_left_intrinsics(path: str | os.PathLike[str]) -> tuple[np.ndarray, tuple[int, int]]:
@@ -160,33 +161,41 @@ class StereoMISDataset:
     return sample
 
 
+def _prepared_left(bgr: np.ndarray) -> np.ndarray:
+  """The top (left) half of a stacked stereo frame, resized and centre-cropped to 640×512."""
+  left = bgr[:bgr.shape[0] // 2]
+  scale = FRAME_SIZE[1] / left.shape[1]
+  left = cv2.resize(left, (FRAME_SIZE[1], round(left.shape[0] * scale)),
+                    interpolation=cv2.INTER_AREA)
+  top = (left.shape[0] - FRAME_SIZE[0]) // 2
+  return left[top:top + FRAME_SIZE[0]]
+
+
 def extract(video: str | os.PathLike[str], out: str | os.PathLike[str], first: int = FIRST,
             last: int = LAST) -> int:
   """Writes left frames ``first … last`` (1-based) of a stacked stereo video; returns the count."""
-  capture = cv2.VideoCapture(os.fspath(video))
-  if not capture.isOpened():
-    raise DataError(f'{video}: cannot open video')
   out = pathlib.Path(out) / 'video_frames'
   out.mkdir(parents=True, exist_ok=True)
-  n = written = 0
-  while n < last:
-    ok, frame = capture.read()
-    if not ok:
-      break
-    n += 1
-    if n < first:
-      continue
-    left = frame[:frame.shape[0] // 2]
-    scale = FRAME_SIZE[1] / left.shape[1]
-    left = cv2.resize(left, (FRAME_SIZE[1], round(left.shape[0] * scale)),
-                      interpolation=cv2.INTER_AREA)
-    top = (left.shape[0] - FRAME_SIZE[0]) // 2
-    cv2.imwrite(str(out / f'{n:06d}l.png'), left[top:top + FRAME_SIZE[0]])
-    written += 1
-  capture.release()
-  if n < last:
-    raise DataError(f'{video}: ended after {n} frames, before frame {last}')
-  return written
+  for n, bgr in enumerate(video_lib.bgr_frames(video, first, last), start=first):
+    cv2.imwrite(str(out / f'{n:06d}l.png'), _prepared_left(bgr))
+  return last - first + 1
+
+
+def left_frames(sequence_dir: pathlib.Path, first: int, last: int, height: int,
+                width: int) -> Iterator[np.ndarray]:
+  """Left frames ``first … last`` (1-based) as float32 RGB [height, width, 3] in [0, 1], from
+  ``video_frames/NNNNNNl.png`` when extracted, else decoded from the stacked-stereo ``*.mp4``
+  (left = top half, not prepared)."""
+  extracted = sequence_dir / 'video_frames'
+  if extracted.is_dir():
+    rgb = (images.read_rgb(extracted / f'{n:06d}l.png') for n in range(first, last + 1))
+  else:
+    videos = sorted(sequence_dir.glob('*.mp4'))
+    if not videos:
+      raise DataError(f'{sequence_dir}: neither video_frames/ nor an .mp4 video')
+    rgb = (video_lib.to_rgb(bgr[:bgr.shape[0] // 2])
+           for bgr in video_lib.bgr_frames(videos[0], first, last))
+  return (images.resize(image, height, width) for image in rgb)
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -213,7 +222,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     print(f'wrote {args.out}: {args.last - args.first} pairs')
   else:
     poses = read_groundtruth(pathlib.Path(args.root) / args.sequence / 'groundtruth.txt')
-    rel = relative_poses(poses, args.first, args.last)
+    rel = relative_poses(poses, args.first, args.last).astype(np.float32)
     np.savez(args.out, data=rel)
     print(f'wrote {args.out}: data float32 {rel.shape}')
 

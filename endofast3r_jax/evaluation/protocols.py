@@ -1,13 +1,15 @@
 """The paper's evaluation protocols on top of a :class:`Predictor`.
 
 * SCARED depth: the test split (551 frames) against ``config.data.gt_depths`` (key ``data``,
-  in split order), :mod:`depth_metrics` (``protocols.md`` §4).
+  in split order), :mod:`depth_metrics` (docs/reference.md §3.1).
 * SCARED pose: trajectories 1 and 2 (``test_files_sequence{k}.txt``); line n predicts the pose
   of the pair (I_n, I_n+1), frame n+1 -> frame n, scored against ``gt_poses_sq{k}.npz`` with
-  the 5-frame snippet ATE / RE (``protocols.md`` §5).
-* Hamlyn depth: the EndoDAC enumeration and crop (``datasets.md`` §1.6), same metrics.
+  the 5-frame snippet ATE / RE (docs/reference.md §3.2).
+* Hamlyn depth: the EndoDAC enumeration and crop (docs/reference.md §4.2), same metrics.
 * StereoMIS pose: P3 frames 9,780-10,980, GT relative poses ``C_n^-1 C_n+1`` (mm) from the
-  kinematics, the same snippet ATE plus the Sim(3) ATE-RMSE (``datasets.md`` §2.6).
+  kinematics, the same snippet ATE plus the Sim(3) ATE-RMSE (docs/reference.md §4.3).
+
+The datasets are read by :mod:`endofast3r_jax.data`; this module only predicts and scores.
 * Synthetic: the same depth and pose protocols on the generated test split and GT.
 
 Every protocol also scores the sanity baselines of :mod:`baselines` through the same code
@@ -20,6 +22,7 @@ its weights and its preprocessing live in the predictor (see ``eval.py``).
 
 from __future__ import annotations
 
+from concurrent import futures
 import dataclasses
 import os
 import pathlib
@@ -28,6 +31,12 @@ from typing import Any, Callable, Iterable, Iterator
 
 import numpy as np
 
+from endofast3r_jax.data import hamlyn
+from endofast3r_jax.data import images
+from endofast3r_jax.data import scared
+from endofast3r_jax.data import splits
+from endofast3r_jax.data import stereomis
+from endofast3r_jax.data import synthetic
 from endofast3r_jax.evaluation import baselines
 from endofast3r_jax.evaluation import depth_metrics
 from endofast3r_jax.evaluation import exports
@@ -181,7 +190,6 @@ def format_depth(summary: dict[str, Any]) -> str:
 def _prefetched(load: Callable[[int], Any], count: int, workers: int,
                 window: int = 32) -> Iterator[Any]:
   """``load(0), load(1), ...`` in order, decoded by ``workers`` threads at most ``window`` ahead."""
-  from concurrent import futures
   with futures.ThreadPoolExecutor(max(1, workers)) as pool:
     pending = [pool.submit(load, i) for i in range(min(window, count))]
     for i in range(count):
@@ -194,8 +202,6 @@ def _prefetched(load: Callable[[int], Any], count: int, workers: int,
 
 def scared_like_dataset(config, split_file: str, frame_ids, *, depth_fn=None):
   """A :class:`ScaredDataset` over ``split_file`` (resolved in the config's split folder)."""
-  from endofast3r_jax.data import scared
-  from endofast3r_jax.data import splits
   path = splits.resolve(config.data, split_file)
   lines = splits.read_split(path)
   return scared.ScaredDataset(config.data.root, lines, frame_ids, config.data.height,
@@ -259,9 +265,7 @@ def scared_depth(predictor: Predictor, config, *, with_baselines: bool = True,
 
 def _native_depth_fn(config):
   if config.data.dataset == 'synthetic':
-    from endofast3r_jax.data import synthetic
     return synthetic.depth_fn(config.data.root)
-  from endofast3r_jax.data import scared
   return scared.scene_points_depth_fn(config.data.root)
 
 
@@ -287,7 +291,6 @@ def pose_sequences(config) -> tuple[int, ...]:
   """SCARED: ``config.eval.pose_sequences``; synthetic: every generated trajectory."""
   if config.data.dataset != 'synthetic':
     return tuple(config.eval.pose_sequences)
-  from endofast3r_jax.data import splits
   found = sorted(int(p.stem[len('test_files_sequence'):])
                  for p in splits.split_dir(config.data).glob('test_files_sequence*.txt'))
   if not found:
@@ -300,7 +303,6 @@ def scared_pose(predictor: Predictor, config, sequence: int, *, with_baselines: 
                 log: Callable[[str], None] = print) -> dict[str, Any]:
   """Trajectory ``sequence`` of SCARED (1: dataset5/keyframe4, 2: dataset3/keyframe4) or of
   the synthetic set: ``test_files_sequence{k}.txt`` against ``gt_poses_sq{k}.npz``."""
-  from endofast3r_jax.data import splits
   pairs, count = relative_pose_pairs(config, f'test_files_sequence{sequence}.txt')
   gt_path = splits.resolve(config.data, f'gt_poses_sq{sequence}.npz')
   gt = load_relative_poses(gt_path)
@@ -316,130 +318,32 @@ def scared_pose(predictor: Predictor, config, sequence: int, *, with_baselines: 
 
 
 # ------------------------------------------------------------------------------------ Hamlyn
-HAMLYN_CROP_COLUMNS = (180, 590)  # sequences > 13 (EndoDAC's PIL box (180, 0, 590, 288))
-
-
-def hamlyn_samples(root: str) -> list[tuple[str, pathlib.Path, pathlib.Path]]:
-  """(sequence folder, left image, left GT) of every valid Hamlyn frame, EndoDAC's order.
-
-  Every ``rectifiedXX`` folder under ``root`` sorted by name; within it every
-  ``image01/*.jpg`` sorted by name whose ``image02/<stem>.jpg``, ``depth01/<stem>.png`` and
-  ``depth02/<stem>.png`` all exist (``datasets.md`` §1.5).
-  """
-  root_path = pathlib.Path(root)
-  if not root_path.is_dir():
-    raise FileNotFoundError(f'Hamlyn root {root} is not a folder')
-  samples = []
-  for seq in sorted(p for p in root_path.iterdir() if (p / 'image01').is_dir()):
-    for image in sorted((seq / 'image01').glob('*.jpg')):
-      stem = image.stem
-      if ((seq / 'image02' / f'{stem}.jpg').is_file() and (seq / 'depth01' / f'{stem}.png').is_file()
-          and (seq / 'depth02' / f'{stem}.png').is_file()):
-        samples.append((seq.name, image, seq / 'depth01' / f'{stem}.png'))
-  if not samples:
-    raise FileNotFoundError(f'{root}: no rectifiedXX/image01/*.jpg with depth01 ground truth')
-  return samples
-
-
-def _hamlyn_cropped(sequence: str, path: pathlib.Path) -> bool:
-  """Whether EndoDAC crops this sequence (numbered above 13)."""
-  try:
-    return int(sequence[-2:]) > 13
-  except ValueError:
-    raise ValueError(f'{path}: sequence folder {sequence!r} does not end in two digits') from None
-
-
-def load_hamlyn_depth(sequence: str, depth_path: pathlib.Path) -> np.ndarray:
-  """GT depth [h, w] mm at its native size, cropped to columns 180:590 in sequences > 13."""
-  import cv2
-  depth = cv2.imread(str(depth_path), cv2.IMREAD_UNCHANGED)
-  if depth is None or depth.ndim != 2:
-    raise ValueError(f'{depth_path}: cannot read a single-channel 16-bit depth PNG')
-  if _hamlyn_cropped(sequence, depth_path):
-    depth = depth[:, slice(*HAMLYN_CROP_COLUMNS)]
-  return depth.astype(np.float32)
-
-
-def load_hamlyn_sample(sequence: str, image_path: pathlib.Path, depth_path: pathlib.Path,
-                       height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
-  """(image [height, width, 3] in [0, 1], GT depth [h, w] mm) with the EndoDAC crop and resize.
-
-  Sequences numbered above 13 are cropped to columns 180:590; the image is resized with PIL
-  LANCZOS (aspect not kept), the GT stays at its (cropped) native size.
-  """
-  from PIL import Image
-  image = Image.open(image_path).convert('RGB')
-  depth = load_hamlyn_depth(sequence, depth_path)
-  if _hamlyn_cropped(sequence, image_path):
-    left, right = HAMLYN_CROP_COLUMNS
-    image = image.crop((left, 0, right, image.height))
-  image = image.resize((width, height), Image.LANCZOS)
-  return np.asarray(image, np.float32) / 255.0, depth
-
-
 def hamlyn_depth(predictor: Predictor, config, *, with_baselines: bool = True,
                  export_dir: str | None = None,
                  log: Callable[[str], None] = print) -> dict[str, Any]:
-  """Hamlyn zero-shot depth: all valid frames, frame-weighted mean (``datasets.md`` §1.6)."""
-  samples = hamlyn_samples(config.data.root)
-  log(f'depth: {len(samples)} Hamlyn frames under {config.data.root}')
+  """Hamlyn zero-shot depth: EndoDAC's frames, crop and LANCZOS resize, frame-weighted mean
+  (docs/reference.md §4.2)."""
+  lines = hamlyn.enumerate_frames(config.data.root)
+  data = hamlyn.HamlynDataset(config.data.root, lines, (0,), config.data.height,
+                              config.data.width, resize=images.resize_lanczos)
+  log(f'depth: {len(data)} Hamlyn frames under {config.data.root}')
+
+  def load(i: int) -> tuple[np.ndarray, np.ndarray]:
+    frames, size = data.frames(i)
+    return frames[0], data.depth(i, size)
+
   workers = config.data.num_workers
-
-  def load(i):
-    return load_hamlyn_sample(*samples[i], config.data.height, config.data.width)
-
-  def load_gt(i):
-    sequence, _, depth_path = samples[i]
-    return load_hamlyn_depth(sequence, depth_path)
-
-  return _depth_protocol(predictor, config, _prefetched(load, len(samples), workers),
-                         _prefetched(load_gt, len(samples), workers),
+  return _depth_protocol(predictor, config, _prefetched(load, len(data), workers),
+                         _prefetched(data.depth, len(data), workers),
                          with_baselines=with_baselines, export_dir=export_dir, log=log)
 
 
 # ------------------------------------------------------------------------------------ StereoMIS
-def stereomis_gt_relative(groundtruth_txt: str, first: int, last: int) -> np.ndarray:
-  """GT relative poses ``G_n = C_n^-1 C_n+1`` (mm) for n = first .. last-1 (1-based frames).
-
-  ``groundtruth.txt`` line n is the camera-to-world pose of frame n, translations in metres.
-  """
-  _, c2w = exports.read_tum(groundtruth_txt)
-  if last > len(c2w):
-    raise ValueError(f'{groundtruth_txt}: {len(c2w)} poses, but frame {last} was asked for')
-  c2w = c2w.copy()
-  c2w[:, :3, 3] *= 1000.0
-  c = c2w[first - 1:last]
-  return np.linalg.inv(c[:-1]) @ c[1:]
-
-
-def stereomis_frames(sequence_dir: pathlib.Path, first: int, last: int, height: int,
-                     width: int) -> Iterator[np.ndarray]:
-  """Left frames ``first .. last`` (1-based), from ``video_frames/NNNNNNl.png`` when extracted,
-  else decoded from the stacked-stereo ``*.mp4`` (left = top half)."""
-  import cv2
-  from endofast3r_jax.data import images
-  extracted = sequence_dir / 'video_frames'
-  if extracted.is_dir():
-    for n in range(first, last + 1):
-      yield images.resize(images.read_rgb(extracted / f'{n:06d}l.png'), height, width)
-    return
-  videos = sorted(sequence_dir.glob('*.mp4'))
-  if not videos:
-    raise FileNotFoundError(f'{sequence_dir}: neither video_frames/ nor an .mp4 video')
-  capture = cv2.VideoCapture(str(videos[0]))
-  try:
-    for n in range(1, last + 1):
-      ok = capture.grab() if n < first else False
-      if n >= first:
-        ok, bgr = capture.read()
-        if ok:
-          left = bgr[:bgr.shape[0] // 2]
-          yield images.resize(cv2.cvtColor(left, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0,
-                              height, width)
-      if not ok:
-        raise ValueError(f'{videos[0]}: ends before frame {n}')
-  finally:
-    capture.release()
+def _consecutive_pairs(frames: Iterator[np.ndarray]) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+  prev = next(frames)
+  for frame in frames:
+    yield prev, frame
+    prev = frame
 
 
 def stereomis_pose(predictor: Predictor, config, *, with_baselines: bool = True,
@@ -448,18 +352,13 @@ def stereomis_pose(predictor: Predictor, config, *, with_baselines: bool = True,
   """StereoMIS Table 3: snippet ATE of (frame n, frame n+1) pairs, plus the Sim(3) ATE-RMSE."""
   cfg = config.data.stereomis
   sequence_dir = pathlib.Path(config.data.root) / cfg.sequence
-  gt = stereomis_gt_relative(str(sequence_dir / 'groundtruth.txt'), cfg.first_frame, cfg.last_frame)
-  frames = stereomis_frames(sequence_dir, cfg.first_frame, cfg.last_frame, config.data.height,
-                            config.data.width)
-
-  def pairs():
-    prev = next(frames)
-    for frame in frames:
-      yield prev, frame
-      prev = frame
-
+  gt = stereomis.relative_poses(stereomis.read_groundtruth(sequence_dir / 'groundtruth.txt'),
+                                cfg.first_frame, cfg.last_frame)
+  frames = stereomis.left_frames(sequence_dir, cfg.first_frame, cfg.last_frame,
+                                 config.data.height, config.data.width)
   start = time.perf_counter()
-  pred = predict_relative_poses(predictor, pairs(), batch_size=config.eval.batch_size)
+  pred = predict_relative_poses(predictor, _consecutive_pairs(frames),
+                                batch_size=config.eval.batch_size)
   log(f'pose: StereoMIS {cfg.sequence} frames {cfg.first_frame}-{cfg.last_frame}, '
       f'{len(pred)} pairs in {time.perf_counter() - start:.1f} s')
   res = score_trajectory(pred, gt, snippet_length=config.eval.snippet_length,

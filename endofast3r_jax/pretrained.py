@@ -1,4 +1,5 @@
-"""Public entry points to the foundation models, loaded from the official checkpoint files.
+"""Public entry points to the foundation models, loaded from the official checkpoint files, and
+:func:`load_pretrained`, which fills a run's fresh variables from its config's checkpoints.
 
     from endofast3r_jax.pretrained import depth_anything_v2, reloc3r
     model, variables = depth_anything_v2('depth_anything_v2_vits.pth', head='relative')
@@ -13,23 +14,37 @@ Nothing is downloaded: pass the path of a file you have.
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 from typing import Any
 
 import flax.linen as nn
+from flax import traverse_util
+import jax
+import ml_collections
+import numpy as np
+
+from endofast3r_jax import preflight
+from endofast3r_jax.models import endofast3r as model_lib
+from endofast3r_jax.models import reloc3r as reloc3r_model
+from endofast3r_jax.weights import af_sfmlearner, common
+from endofast3r_jax.weights import depth_anything as da_weights
+from endofast3r_jax.weights import endofast3r as released
+from endofast3r_jax.weights import reloc3r as reloc3r_weights
+
+log = logging.getLogger(__name__)
 
 
 def depth_anything_v2(path: str | Path, head: str = 'relative',
                       **overrides: Any) -> tuple[nn.Module, dict]:
   """Depth Anything V2 from HF safetensors or the original ``depth_anything_v2_vit*.pth``."""
-  from endofast3r_jax.weights.depth_anything import load_depth_anything_v2
-  return load_depth_anything_v2(path, head=head, **overrides)
+  return da_weights.load_depth_anything_v2(path, head=head, **overrides)
 
 
 def released_config() -> Any:
   """``configs/scared.py`` (the paper's model, which the released files fit); it lives beside
   the package, so run from the repository root."""
-  from configs import scared
+  from configs import scared  # configs/ sits beside the package, not inside it
   return scared.get_config()
 
 
@@ -40,19 +55,79 @@ def endofast3r(folder: str | Path, config: Any = None) -> tuple[nn.Module, dict]
   ``config`` describes the model (default :func:`released_config`); its checkpoint paths are
   not read. Returns ``(EndoFASt3r, {'params', 'batch_stats'})`` of all four networks.
   """
-  import jax
-  import numpy as np
-  from endofast3r_jax.models import endofast3r as model_lib
-  from endofast3r_jax.weights.endofast3r import load_released
   config = config if config is not None else released_config()
   model = model_lib.build_model(config)
   shapes = jax.eval_shape(lambda rng: model_lib.init_variables(model, rng, config),
                           jax.random.PRNGKey(0))
   template = jax.tree.map(lambda s: np.broadcast_to(np.zeros((), s.dtype), s.shape), shapes)
-  return model, jax.tree.map(jax.numpy.asarray, load_released(template, str(folder)))
+  return model, jax.tree.map(jax.numpy.asarray, released.load_released(template, str(folder)))
 
 
 def reloc3r(path: str | Path, head: str = 'reloc3r', **overrides: Any) -> tuple[nn.Module, dict]:
   """Reloc3r from ``Reloc3r-{224,512}.pth`` or ``model.safetensors``; head reloc3r | reloc3rx."""
-  from endofast3r_jax.weights.reloc3r import load_reloc3r
-  return load_reloc3r(path, head=head, **overrides)
+  return reloc3r_weights.load_reloc3r(path, head=head, **overrides)
+
+
+def _replace(variables: dict, network: str, loaded: dict) -> dict:
+  out = {'params': dict(variables['params']), 'batch_stats': dict(variables['batch_stats'])}
+  out['params'][network] = loaded['params']
+  if loaded.get('batch_stats'):
+    out['batch_stats'][network] = loaded['batch_stats']
+  return out
+
+
+def load_pretrained(variables: dict, model_config: ml_collections.ConfigDict,
+                    init_from: str = '') -> dict:
+  """Fill ``variables`` from the checkpoint paths of ``config.model``, or from the released
+  Endo-FASt3r folder ``init_from`` (``config.init_from``: all four networks, adapters included).
+
+  A path that is not a file, or an empty one without ``model.allow_random_init``, raises a
+  ConfigError naming the field (``preflight.checkpoint_problems``): a run without its
+  pretrained weights is not an Endo-FASt3r run. With the opt-in, a network whose path is
+  empty keeps its random initialisation, with a warning.
+  """
+  preflight.require(preflight.checkpoint_problems(model_config, init_from))
+  if init_from:
+    template = jax.tree_util.tree_map(
+        lambda x: np.broadcast_to(np.zeros((), x.dtype), x.shape), variables)
+    return released.load_released(template, init_from)
+  depth_path = model_config.depth.checkpoint
+  if depth_path:
+    variables = _replace(variables, 'depth', {'params': _load_depth(
+        variables['params']['depth'], depth_path)})
+  else:
+    log.warning('model.depth.checkpoint is empty: the depth network starts from RANDOM weights')
+  pose_path = model_config.pose.checkpoint
+  if pose_path:
+    variables = _replace(variables, 'pose', _load_pose(model_config.pose, pose_path))
+  else:
+    log.warning('model.pose.checkpoint is empty: the pose network starts from RANDOM weights')
+  flow_cfg = model_config.flow
+  for network, prefix in (('optical_flow', 'position'), ('appearance_flow', 'transform')):
+    encoder_path = flow_cfg[f'{prefix}_encoder_checkpoint']
+    decoder_path = flow_cfg[f'{prefix}_checkpoint']
+    if encoder_path:  # the decoder's path too: checkpoint_problems refuses one of the two
+      template = {'params': variables['params'][network],
+                  'batch_stats': variables['batch_stats'][network]}
+      template = jax.tree_util.tree_map(np.asarray, template)
+      variables = _replace(variables, network, af_sfmlearner.fill_flow_net(
+          template, encoder_path, decoder_path, network))
+    else:
+      log.warning('model.flow.%s_encoder_checkpoint / %s_checkpoint are empty: the %s network '
+                  'starts from RANDOM weights', prefix, prefix, network)
+  return variables
+
+
+def _load_depth(template: dict, path: str) -> dict:
+  """Depth Anything V2 weights into the depth params; adapter leaves keep their init."""
+  flat = traverse_util.flatten_dict(template, sep='/')
+  fresh = [k for k in flat if '/adapter/' in k]
+  return da_weights.fill_depth_params(jax.tree_util.tree_map(np.asarray, template),
+                                      common.read_state_dict(path), path, allow_missing=fresh)
+
+
+def _load_pose(pose_cfg: ml_collections.ConfigDict, path: str) -> dict:
+  """Reloc3r-512 weights into Reloc3rX (fresh axis-angle head and adapters, as the reference)."""
+  model = reloc3r_model.pose_model_from_config(pose_cfg)
+  return reloc3r_weights.reloc3r_variables_from_state_dict(model, common.read_state_dict(path),
+                                                           path)

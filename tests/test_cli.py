@@ -17,8 +17,11 @@ from configs import demo
 from configs import scared
 from endofast3r_jax import compile_cache
 from endofast3r_jax import preflight
+from endofast3r_jax import pretrained
 from endofast3r_jax.errors import ConfigError
 from endofast3r_jax.models import endofast3r
+from endofast3r_jax.training import checkpoint
+from endofast3r_jax.training import state
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 ALL_EMPTY = ('model.depth.checkpoint, model.pose.checkpoint, model.flow.position_encoder_checkpoint, '
@@ -64,10 +67,10 @@ def test_load_pretrained_refuses_random_init_unless_opted_in(caplog):
                'batch_stats': {'optical_flow': {}, 'appearance_flow': {}}}
   config = scared.get_config()
   with pytest.raises(ConfigError, match=r'^model\.depth\.checkpoint, model\.pose\.checkpoint'):
-    endofast3r.load_pretrained(variables, config.model)
+    pretrained.load_pretrained(variables, config.model)
   config.model.allow_random_init = True
   with caplog.at_level(logging.WARNING):
-    assert endofast3r.load_pretrained(variables, config.model) is variables
+    assert pretrained.load_pretrained(variables, config.model) is variables
   assert sum('starts from RANDOM weights' in r.getMessage() for r in caplog.records) == 4
 
 
@@ -145,8 +148,6 @@ cli.run(lambda argv: print(sorted(checkpoint.restore_params(argv[1])['params']))
 
 
 def test_orbax_logs_only_with_verbose(tmp_path):
-  from endofast3r_jax.training import checkpoint
-  from endofast3r_jax.training import state
   variables = {'params': {'depth': {'kernel': jax.numpy.ones(3)}}, 'batch_stats': {}}
   ckpt = checkpoint.Checkpointer(str(tmp_path), keep=1, best_metric='abs_rel', async_save=False)
   ckpt.save(state.create(variables, {'main': optax.sgd(1e-3)}, jax.random.PRNGKey(0)),

@@ -18,6 +18,7 @@ from scipy.spatial.transform import Rotation
 
 from configs import demo
 from endofast3r_jax import foundation
+from endofast3r_jax import pretrained
 from endofast3r_jax.evaluation import predictors
 from endofast3r_jax.models import depth_anything
 from endofast3r_jax.models import endofast3r
@@ -254,7 +255,7 @@ def test_shipped_checkpoints_load_into_the_demo_model(rng, caplog):
                'batch_stats': _random_like(dict(shapes['batch_stats']), rng)}
 
   with caplog.at_level(logging.WARNING):
-    loaded = endofast3r.load_pretrained(variables, config.model)
+    loaded = pretrained.load_pretrained(variables, config.model)
   random = [r.getMessage() for r in caplog.records if 'starts from RANDOM weights' in r.getMessage()]
   assert len(random) == 2 and all('flow' in m for m in random)  # only the flow nets
   for network in ('optical_flow', 'appearance_flow'):

@@ -1,4 +1,4 @@
-"""``models.endofast3r.load_pretrained`` end to end: checkpoint files of all four families, written
+"""``pretrained.load_pretrained`` end to end: checkpoint files of all four families, written
 by independent torch code in their own namings, into the full parameter tree with fresh adapters.
 
 - Depth Anything V2: a transformers ``DepthAnythingForDepthEstimation`` saved with
@@ -21,12 +21,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import traverse_util
+from safetensors.numpy import save_file
 
 torch = pytest.importorskip('torch')
 transformers = pytest.importorskip('transformers')
 
 from configs import scared  # noqa: E402
 from endofast3r_jax import adapters as A  # noqa: E402
+from endofast3r_jax import pretrained  # noqa: E402
 from endofast3r_jax.models import endofast3r as model_lib  # noqa: E402
 from endofast3r_jax.weights import af_sfmlearner, common  # noqa: E402
 from endofast3r_jax.weights import depth_anything as da_weights  # noqa: E402
@@ -179,7 +181,7 @@ def _block_spec(config_adapter, width_in, width_out, prefix):
 
 def test_all_four_families_fill_the_full_tree(files, fresh, rng):
   config = _config(files)
-  loaded = model_lib.load_pretrained(fresh, config.model)
+  loaded = pretrained.load_pretrained(fresh, config.model)
   assert set(loaded['params']) == set(model_lib.NETWORKS)
   assert set(loaded['batch_stats']) == {'optical_flow', 'appearance_flow'}
 
@@ -232,7 +234,7 @@ def test_all_four_families_fill_the_full_tree(files, fresh, rng):
 
 def test_original_depth_pth_fills_the_depth_network(files, fresh, rng):
   config = _config(files, networks=('depth',), depth='original')
-  loaded = model_lib.load_pretrained(fresh, config.model)
+  loaded = pretrained.load_pretrained(fresh, config.model)
   state = common.read_state_dict(files['original'])
   assert da_weights.detect_naming(state) == 'original'
   converted, _ = da_weights.convert_depth_anything_state_dict(state)
@@ -253,7 +255,6 @@ def _edited(files, tmp_path, name, edit):
   edit(state)
   path = tmp_path / files[name].name
   if path.suffix == '.safetensors':
-    from safetensors.numpy import save_file  # pylint: disable=g-import-not-at-top
     save_file(state, str(path))
   else:
     torch.save({k: torch.from_numpy(np.array(v)) for k, v in state.items()}, path)
@@ -292,4 +293,4 @@ def test_a_missing_or_misshaped_key_is_named(files, fresh, tmp_path, network, na
   broken = _edited(files, tmp_path, name, edit)
   config = _config(broken, networks=(network,), depth=name if network == 'depth' else 'hf')
   with pytest.raises(CheckpointError, match=named):
-    model_lib.load_pretrained(fresh, config.model)
+    pretrained.load_pretrained(fresh, config.model)

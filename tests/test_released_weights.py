@@ -246,7 +246,7 @@ def test_init_from_fills_every_network_from_the_folder(release):
   shapes = jax.eval_shape(lambda r: model_lib.init_variables(model, r, config),
                           jax.random.PRNGKey(0))
   template = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), shapes)
-  loaded = model_lib.load_pretrained(template, config.model, str(folder))
+  loaded = pretrained.load_pretrained(template, config.model, str(folder))
   pose = common.read_state_dict(folder / 'pose.pth')
   np.testing.assert_array_equal(loaded['params']['pose']['head']['fc_rot']['kernel'],
                                 pose['pose_head.fc_rot.weight'].T)
@@ -325,7 +325,7 @@ def test_a_missing_file_is_named_before_anything_is_read(release, tmp_path):
   [problem] = preflight.checkpoint_problems(config.model, str(folder))
   assert problem.startswith('model.pose.checkpoint: leave empty with init_from')
   with pytest.raises(ConfigError, match='model.pose.checkpoint'):
-    model_lib.load_pretrained({}, config.model, str(folder))
+    pretrained.load_pretrained({}, config.model, str(folder))
 
 
 @pytest.mark.slow

@@ -16,8 +16,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from endofast3r_jax import adapters
+from endofast3r_jax import objective
+from endofast3r_jax import pretrained
 from endofast3r_jax.evaluation import depth_metrics
 from endofast3r_jax.evaluation.protocols import Predictor
+from endofast3r_jax.models import depth_anything
+from endofast3r_jax.models import endofast3r
+from endofast3r_jax.models import reloc3r
+from endofast3r_jax.training import checkpoint as ckpt
+from endofast3r_jax.training import partition
 
 # Floor of a relative (ReLU) disparity before inversion, so that background zeros give a
 # finite (then clipped) depth instead of a division by zero.
@@ -40,7 +48,6 @@ def adapter_free_config(config):
 
 def merge_variables(variables: dict[str, Any], config) -> dict[str, Any]:
   """Folds every adapter of the depth and pose networks into its frozen kernel."""
-  from endofast3r_jax import adapters
   def merge(tree, cfg):
     return adapters.merge_adapters(tree, mora_type=cfg.mora_type, lora_alpha=cfg.lora_alpha)
 
@@ -56,8 +63,6 @@ def merge_variables(variables: dict[str, Any], config) -> dict[str, Any]:
 def load_trained(config, checkpoint: str, step: int | str | None = None, *,
                  merge_adapters: bool = False) -> tuple[Any, dict[str, Any], Any]:
   """(model, variables, config actually built) of a run's params-only checkpoint item."""
-  from endofast3r_jax.models import endofast3r
-  from endofast3r_jax.training import checkpoint as ckpt
   variables = ckpt.restore_params(checkpoint, step)
   if merge_adapters:
     variables = merge_variables(variables, config)
@@ -68,8 +73,6 @@ def load_trained(config, checkpoint: str, step: int | str | None = None, *,
 def load_released(config, folder: str, *,
                   merge_adapters: bool = False) -> tuple[Any, dict[str, Any], Any]:
   """(model, variables, config actually built) of the released Endo-FASt3r folder."""
-  from endofast3r_jax import pretrained
-  from endofast3r_jax.models import endofast3r
   model, variables = pretrained.endofast3r(folder, config)
   if merge_adapters:
     variables = merge_variables(variables, config)
@@ -80,7 +83,6 @@ def load_released(config, folder: str, *,
 
 def trained(config, model, variables: dict[str, Any], name: str = 'Endo-FASt3r') -> Predictor:
   """Depth (disp0 -> scaled disparity) and pose (view1 = frame a, view2 = frame b) of a run."""
-  from endofast3r_jax import objective
   depth_jit = jax.jit(functools.partial(objective.predict_depth, model=model))
   pose_jit = jax.jit(functools.partial(objective.predict_pose, model=model))
   min_depth, max_depth = config.model.depth.min_depth, config.model.depth.max_depth
@@ -109,8 +111,6 @@ def zero_shot_dav2(path: str, config) -> Predictor:
   models) and ImageNet normalised, as the original repository's ``infer_image``; the relative
   disparity is then median-scaled by the protocol like any other.
   """
-  from endofast3r_jax import pretrained
-  from endofast3r_jax.models import depth_anything
   depth_cfg = config.model.depth
   sizes = {k: depth_cfg[k] for k in DEPTH_SIZE_FIELDS if depth_cfg[k] is not None}
   variant = depth_cfg.variant if sizes else None
@@ -138,8 +138,6 @@ def zero_shot_reloc3r(path: str, config) -> Predictor:
   frames are resized to a long side of ``config.eval.zero_shot_pose_width`` (512) and
   centre-cropped to multiples of 16, as Reloc3r's ``load_images``.
   """
-  from endofast3r_jax import pretrained
-  from endofast3r_jax.models import reloc3r
   sizes = {k: config.model.pose[k] for k in POSE_SIZE_FIELDS}
   model, variables = pretrained.reloc3r(path, head='reloc3r', **sizes)
   apply = jax.jit(functools.partial(model.apply, train=False))
@@ -167,7 +165,6 @@ def latency_ms(fn: Callable[..., Any], *args: Any, repeats: int = 10) -> float:
 
 def depth_parameter_counts(variables: dict[str, Any], config) -> tuple[float, float]:
   """(total, trainable) parameters of the depth network in millions (Table 1's Total / Train)."""
-  from endofast3r_jax.training import partition
   depth = {'depth': variables['params']['depth']}
   mask = partition.trainable_mask(depth, config.trainable.depth)
   return partition.count(depth) / 1e6, partition.count(depth, mask) / 1e6

@@ -13,7 +13,6 @@ them one at a time with the train/eval mode and gradient flow the reference give
 from __future__ import annotations
 
 import functools
-import logging
 from collections.abc import Sequence
 from typing import Any
 
@@ -21,19 +20,9 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import ml_collections
-import numpy as np
 
-from flax import traverse_util
-
-from endofast3r_jax import preflight
 from endofast3r_jax.models import depth_anything, reloc3r
 from endofast3r_jax.models.flow import FlowNet, flow_net_from_config
-from endofast3r_jax.weights import af_sfmlearner, common
-from endofast3r_jax.weights import endofast3r as released
-from endofast3r_jax.weights import depth_anything as da_weights
-from endofast3r_jax.weights import reloc3r as reloc3r_weights
-
-log = logging.getLogger(__name__)
 
 NETWORKS = ('depth', 'pose', 'optical_flow', 'appearance_flow')
 
@@ -134,68 +123,3 @@ def init_variables(model: EndoFASt3r, rng: jax.Array,
   frames = jnp.zeros(shape, jnp.float32)
   variables = jax.jit(lambda key: model.init(key, frames))(rng)
   return {'params': dict(variables['params']), 'batch_stats': dict(variables.get('batch_stats', {}))}
-
-
-def _replace(variables: dict, network: str, loaded: dict) -> dict:
-  out = {'params': dict(variables['params']), 'batch_stats': dict(variables['batch_stats'])}
-  out['params'][network] = loaded['params']
-  if loaded.get('batch_stats'):
-    out['batch_stats'][network] = loaded['batch_stats']
-  return out
-
-
-def load_pretrained(variables: dict, model_config: ml_collections.ConfigDict,
-                    init_from: str = '') -> dict:
-  """Fill ``variables`` from the checkpoint paths of ``config.model``, or from the released
-  Endo-FASt3r folder ``init_from`` (``config.init_from``: all four networks, adapters included).
-
-  A path that is not a file, or an empty one without ``model.allow_random_init``, raises a
-  ConfigError naming the field (``preflight.checkpoint_problems``): a run without its
-  pretrained weights is not an Endo-FASt3r run. With the opt-in, a network whose path is
-  empty keeps its random initialisation, with a warning.
-  """
-  preflight.require(preflight.checkpoint_problems(model_config, init_from))
-  if init_from:
-    template = jax.tree_util.tree_map(
-        lambda x: np.broadcast_to(np.zeros((), x.dtype), x.shape), variables)
-    return released.load_released(template, init_from)
-  depth_path = model_config.depth.checkpoint
-  if depth_path:
-    variables = _replace(variables, 'depth', {'params': _load_depth(
-        variables['params']['depth'], depth_path)})
-  else:
-    log.warning('model.depth.checkpoint is empty: the depth network starts from RANDOM weights')
-  pose_path = model_config.pose.checkpoint
-  if pose_path:
-    variables = _replace(variables, 'pose', _load_pose(model_config.pose, pose_path))
-  else:
-    log.warning('model.pose.checkpoint is empty: the pose network starts from RANDOM weights')
-  flow_cfg = model_config.flow
-  for network, prefix in (('optical_flow', 'position'), ('appearance_flow', 'transform')):
-    encoder_path = flow_cfg[f'{prefix}_encoder_checkpoint']
-    decoder_path = flow_cfg[f'{prefix}_checkpoint']
-    if encoder_path:  # the decoder's path too: checkpoint_problems refuses one of the two
-      template = {'params': variables['params'][network],
-                  'batch_stats': variables['batch_stats'][network]}
-      template = jax.tree_util.tree_map(np.asarray, template)
-      variables = _replace(variables, network, af_sfmlearner.fill_flow_net(
-          template, encoder_path, decoder_path, network))
-    else:
-      log.warning('model.flow.%s_encoder_checkpoint / %s_checkpoint are empty: the %s network '
-                  'starts from RANDOM weights', prefix, prefix, network)
-  return variables
-
-
-def _load_depth(template: dict, path: str) -> dict:
-  """Depth Anything V2 weights into the depth params; adapter leaves keep their init."""
-  flat = traverse_util.flatten_dict(template, sep='/')
-  fresh = [k for k in flat if '/adapter/' in k]
-  return da_weights.fill_depth_params(jax.tree_util.tree_map(np.asarray, template),
-                                      common.read_state_dict(path), path, allow_missing=fresh)
-
-
-def _load_pose(pose_cfg: ml_collections.ConfigDict, path: str) -> dict:
-  """Reloc3r-512 weights into Reloc3rX (fresh axis-angle head and adapters, as the reference)."""
-  model = reloc3r.pose_model_from_config(pose_cfg)
-  return reloc3r_weights.reloc3r_variables_from_state_dict(model, common.read_state_dict(path),
-                                                           path)

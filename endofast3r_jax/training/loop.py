@@ -73,6 +73,7 @@ def endofast3r_task(config: ml_collections.ConfigDict) -> Task:
   """The real task: Endo-FASt3r's model, objective and data pipeline from ``config``."""
   # pylint: disable=g-import-not-at-top
   from endofast3r_jax import objective
+  from endofast3r_jax import pretrained
   from endofast3r_jax.data import pipeline
   from endofast3r_jax.models import endofast3r
   # pylint: enable=g-import-not-at-top
@@ -88,8 +89,8 @@ def endofast3r_task(config: ml_collections.ConfigDict) -> Task:
 
   return Task(
       init_variables=lambda rng: endofast3r.init_variables(model, rng, config),
-      load_pretrained=lambda variables: endofast3r.load_pretrained(variables, config.model,
-                                                                 config.init_from),
+      load_pretrained=lambda variables: pretrained.load_pretrained(variables, config.model,
+                                                                   config.init_from),
       flow_loss=functools.partial(objective.flow_phase_loss, model=model, loss_cfg=config.loss),
       main_loss=functools.partial(objective.main_phase_loss, model=model, loss_cfg=config.loss,
                                   frame_ids=tuple(config.data.frame_ids)),

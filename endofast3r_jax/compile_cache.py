@@ -29,7 +29,7 @@ def enable(path: str) -> str | None:
     return os.environ[ENV_VAR]
   if not path:
     return None
-  import jax  # pylint: disable=g-import-not-at-top
+  import jax  # pylint: disable=g-import-not-at-top  (entry points import this before JAX)
   folder = os.path.expanduser(path)
   jax.config.update('jax_compilation_cache_dir', folder)
   jax.config.update('jax_persistent_cache_min_compile_time_secs', MIN_COMPILE_TIME_SECS)

@@ -33,6 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from safetensors.numpy import save_file
 
 from endofast3r_jax.data import augment
 from endofast3r_jax.data import images
@@ -287,7 +288,6 @@ def evaluate_pose(model, params, val: list[Sequence_]) -> dict:
 
 def write_safetensors(path: pathlib.Path, state: dict[str, np.ndarray], meta: dict) -> None:
   """Atomic write (a temporary file renamed over the target)."""
-  from safetensors.numpy import save_file
   tmp = path.with_suffix('.tmp')
   save_file({k: np.ascontiguousarray(v, np.float32) for k, v in state.items()}, str(tmp),
             metadata={k: str(v) for k, v in meta.items()})

@@ -17,6 +17,9 @@ import ml_collections
 
 from endofast3r_jax.errors import ConfigError, UserError
 
+# Modules that import JAX are imported inside the functions below: the entry points run these
+# checks before they import JAX.
+
 # The pretrained checkpoints of config.model, as '<section>.<field>'.
 CHECKPOINT_FIELDS = ('depth.checkpoint', 'pose.checkpoint',
                      'flow.position_encoder_checkpoint', 'flow.position_checkpoint',

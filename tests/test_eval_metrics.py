@@ -8,6 +8,7 @@ import sys
 import cv2
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from endofast3r_jax.evaluation import depth_metrics as dm
 from endofast3r_jax.evaluation import pose_metrics as pm
@@ -89,7 +90,6 @@ def test_depth_skips_frames_without_ground_truth(rng):
 
 # ------------------------------------------------------------------ pose
 def _random_relative_poses(rng, n):
-  from scipy.spatial.transform import Rotation
   poses = np.tile(np.eye(4), (n, 1, 1))
   poses[:, :3, :3] = Rotation.from_rotvec(rng.normal(0, 0.01, (n, 3))).as_matrix()
   poses[:, :3, 3] = rng.normal(0, 0.3, (n, 3))
@@ -188,7 +188,6 @@ def test_eval_pose_cli_prints_ate():
 
 
 def test_aligned_ate_recovers_similarity_transform(rng):
-  from scipy.spatial.transform import Rotation
   gt = pm.chain_poses(_random_relative_poses(rng, 30))
   rot = Rotation.from_rotvec([0.3, -0.2, 0.5]).as_matrix()
   pred = gt.copy()

@@ -18,6 +18,7 @@ transformers = pytest.importorskip('transformers')
 
 from configs import demo  # noqa: E402
 from endofast3r_jax.evaluation import predictors  # noqa: E402
+from endofast3r_jax.evaluation import protocols  # noqa: E402
 from endofast3r_jax.models.depth_anything import preprocess_for_depth_anything  # noqa: E402
 from endofast3r_jax.models.reloc3r import preprocess_reloc3r_image  # noqa: E402
 from tests.pose_torch_reference import TorchReloc3r, randomize_  # noqa: E402
@@ -113,7 +114,6 @@ def test_zero_shot_reloc3r_at_the_config_sizes(reloc3r_file, rng):
 @pytest.mark.slow  # about a minute of CPU: a run and two foundation models compiled twice
 def test_eval_scores_a_run_and_both_zero_shot_models_in_one_table(demo_run, dav2_file,
                                                                   reloc3r_file, tmp_path):
-  from endofast3r_jax.evaluation import protocols
   config, work, data = demo_run
   sizes = ['--config.eval.zero_shot_depth_input_size=126', '--config.eval.zero_shot_pose_width=160']
   out = subprocess.run(

@@ -16,6 +16,7 @@ import pytest
 from scipy import ndimage
 
 from configs import default
+from configs import demo
 from endofast3r_jax import adapters, geometry, objective
 from endofast3r_jax.models.endofast3r import EndoFASt3r, build_model, init_variables
 from endofast3r_jax.models.reloc3r import Reloc3r
@@ -219,7 +220,6 @@ def test_true_depth_and_pose_beat_a_wrong_pose():
 
 @pytest.mark.slow
 def test_demo_config_end_to_end(rng):
-  from configs import demo
   config = demo.get_config()
   model = build_model(config)
   variables = init_variables(model, jax.random.PRNGKey(0), config)

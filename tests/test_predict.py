@@ -16,6 +16,9 @@ import pytest
 from configs import demo
 from endofast3r_jax.data import synthetic
 from endofast3r_jax.evaluation import exports
+from endofast3r_jax.models import endofast3r
+from endofast3r_jax.training import checkpoint
+from endofast3r_jax.training import state
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 
@@ -23,10 +26,6 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 @pytest.fixture(scope='module')
 def demo_run(tmp_path_factory):
   """(config, workdir, data root): 1 synthetic sequence of 8 frames and a step-0 checkpoint."""
-  from endofast3r_jax.models import endofast3r
-  from endofast3r_jax.training import checkpoint
-  from endofast3r_jax.training import state
-
   root = tmp_path_factory.mktemp('run')
   data = root / 'data'
   config = demo.get_config()
@@ -51,7 +50,6 @@ def demo_run(tmp_path_factory):
 
 
 def test_eval_on_demo_checkpoint_prints_table(demo_run, tmp_path):
-  from endofast3r_jax.models import endofast3r
   config, work, data = demo_run
   out = subprocess.run(
       [sys.executable, 'eval.py', '--config', 'configs/demo.py', '--checkpoint', str(work),

@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import traverse_util
+from safetensors.numpy import save_file
 
 from endofast3r_jax.models.depth_anything import build_depth_anything
 from endofast3r_jax.models.reloc3r import Reloc3r
@@ -25,7 +26,6 @@ def _random_like(params, seed):
 
 
 def test_depth_anything_hf_export_reads_back_exactly(tmp_path):
-  from safetensors.numpy import save_file
   model = build_depth_anything('vits', 'relative', **SMALL_DEPTH)
   flat = _random_like(model.init(jax.random.key(0), jnp.zeros((1, 28, 28, 3)))['params'], 1)
   state = da_weights.depth_anything_state_dict(traverse_util.unflatten_dict(flat, sep='/'))
@@ -48,7 +48,6 @@ def test_depth_anything_hf_export_reads_back_exactly(tmp_path):
 
 
 def test_reloc3r_export_reads_back_exactly(tmp_path):
-  from safetensors.numpy import save_file
   model = Reloc3r(**SMALL_POSE)
   x = jnp.zeros((1, 32, 32, 3))
   flat = _random_like(model.init(jax.random.key(0), x, x)['params'], 2)

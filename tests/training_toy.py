@@ -10,8 +10,11 @@ subprocess tests: ``python tests/training_toy.py WORKDIR [key=value ...]``.
 
 from __future__ import annotations
 
+import json
+import logging
 import os
 import sys
+import time
 
 import flax.linen as nn
 import jax
@@ -141,7 +144,6 @@ def toy_config(**overrides) -> ml_collections.ConfigDict:
 
 
 def toy_task(config: ml_collections.ConfigDict) -> loop.Task:
-  import time  # pylint: disable=g-import-not-at-top
 
   def train_batches(start_step, process_index, process_count):
     local = config.optim.batch_size // process_count
@@ -172,8 +174,6 @@ def run(workdir: str, **overrides):
 
 
 if __name__ == '__main__':
-  import json  # pylint: disable=g-import-not-at-top
-  import logging  # pylint: disable=g-import-not-at-top
   logging.basicConfig(level=logging.INFO, force=True)
   kwargs = {}
   for arg in sys.argv[2:]:

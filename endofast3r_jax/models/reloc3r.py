@@ -29,6 +29,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
+from PIL import Image
 
 from endofast3r_jax import adapters, geometry
 from endofast3r_jax.adapters import AdapterSpec
@@ -338,8 +339,6 @@ def preprocess_reloc3r_image(image: np.ndarray, size: int = 512,
   ``image`` is ``[H, W, 3]`` uint8 RGB (or float in [0, 1], quantised like ``ToPILImage``).
   LANCZOS when shrinking, BICUBIC otherwise; returns ``[h, w, 3]`` float32 in [-1, 1].
   """
-  from PIL import Image
-
   image = np.asarray(image)
   if image.dtype != np.uint8:
     image = (np.asarray(image, np.float32) * 255.0).astype(np.uint8)  # torch .byte() truncates

@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 from flax import traverse_util
+from safetensors.numpy import load_file
 
 from endofast3r_jax.weights.errors import CheckpointError
 from endofast3r_jax.weights.torch_pickle import load_pth
@@ -28,7 +29,6 @@ def read_state_dict(path: str | Path, unwrap: Iterable[str] = ('model', 'state_d
   if not path.is_file():
     raise CheckpointError(f'{path}: checkpoint file not found')
   if path.suffix == '.safetensors':
-    from safetensors.numpy import load_file
     try:
       return dict(load_file(str(path)))
     except Exception as e:

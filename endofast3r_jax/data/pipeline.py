@@ -97,11 +97,16 @@ def epoch_permutation(seed: int, epoch: int, size: int) -> np.ndarray:
   return np.random.default_rng([seed, epoch]).permutation(size)
 
 
+def check_batch_splits(batch_size: int, parts: int, what: str) -> None:
+  """Raises unless the global batch splits evenly into ``parts`` (devices or processes)."""
+  if batch_size % parts:
+    raise ValueError(f'config.optim.batch_size={batch_size} is not divisible by the {parts} '
+                     f'{what}')
+
+
 def host_rows(batch_size: int, process_index: int, process_count: int) -> slice:
   """This host's rows of the global batch."""
-  if batch_size % process_count:
-    raise ValueError(f'config.optim.batch_size={batch_size} is not divisible by the '
-                     f'{process_count} processes')
+  check_batch_splits(batch_size, process_count, 'processes')
   per_host = batch_size // process_count
   return slice(process_index * per_host, (process_index + 1) * per_host)
 

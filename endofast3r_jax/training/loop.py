@@ -189,10 +189,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
 
   # ---------------------------------------------------------------- devices
   mesh = step_lib.DataParallel.create()
-  mesh.check_batch_size(config.optim.batch_size)
-  if config.optim.batch_size % jax.process_count():
-    raise ValueError(f'config.optim.batch_size={config.optim.batch_size} is not divisible by '
-                     f'{jax.process_count()} processes')
+  mesh.check_batch_size(config.optim.batch_size)  # hence by the processes too (equal devices each)
   log.info('data mesh: %d devices on %d process(es); global batch %d', mesh.num_devices,
            jax.process_count(), config.optim.batch_size)
 

@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from endofast3r_jax.data import pipeline
 from endofast3r_jax.training.state import TrainState
 
 PyTree = Any
@@ -141,9 +142,7 @@ class DataParallel:
     return NamedSharding(self.mesh, P('data'))
 
   def check_batch_size(self, global_batch: int) -> None:
-    if global_batch % self.num_devices:
-      raise ValueError(f'config.optim.batch_size={global_batch} is not divisible by the '
-                       f'{self.num_devices} devices of the data mesh')
+    pipeline.check_batch_splits(global_batch, self.num_devices, 'devices of the data mesh')
 
   def replicate(self, tree: PyTree) -> PyTree:
     """Places host or device values replicated on every device (same value on every host)."""

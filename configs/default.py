@@ -93,7 +93,7 @@ def get_config() -> ml_collections.ConfigDict:
       'max_depth': 150.0,
       # none: the [0, 1] frame as is (the reference); imagenet: DA V2's own input normalisation.
       'input_normalization': 'none',
-      # Test-only overrides of the variant's sizes (None = the variant's real size).
+      # Overrides of the variant's sizes for the demo and tests (None = the variant's real size).
       'width': None, 'depth': None, 'num_heads': None, 'features': None,
       'out_channels': None, 'out_indices': None,
       'adapter': adapter_config('domora', DEPTH_RANKS),

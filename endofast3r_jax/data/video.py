@@ -1,4 +1,4 @@
-"""Frames of a video file (the one place that opens a ``cv2.VideoCapture``) or of an image folder."""
+"""Frames of a video (the one place that opens a ``cv2.VideoCapture``) or of an image folder."""
 
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """StereoMIS (Hayoz et al., IJCARS 2023) for zero-shot pose: sequence P3, frames 9,780–10,980.
 
 Prepared layout (what robust-pose-estimator's ``preprocess_video_data.py`` writes, or the
-``extract`` command below; datasets.md §2.2–2.3)::
+``extract`` command below; docs/reference.md §4.3)::
 
   <root>/P3/video_frames/{n:06d}l.png   left frames, n = 1-based video frame counter
   <root>/P3/groundtruth.txt             one TUM line per video frame: stamp tx ty tz qx qy qz qw
@@ -109,7 +109,7 @@ def read_left_intrinsics(path: str | os.PathLike[str]) -> tuple[np.ndarray, tupl
 
 
 def prepared_intrinsics(k: np.ndarray, native: tuple[int, int]) -> np.ndarray:
-  """K after the resize-then-centre-crop to 640×512 (datasets.md §2.5), unrectified."""
+  """K after the resize-then-centre-crop to 640×512 (docs/reference.md §4.4), unrectified."""
   scale = FRAME_SIZE[1] / native[1]
   k = k.copy()
   k[:2] *= scale

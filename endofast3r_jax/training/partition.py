@@ -4,7 +4,7 @@ A leaf is trainable when any pattern *fully* matches its path (``re.fullmatch``)
 ``depth/backbone/encoder/layer_3/attention/query/adapter/lora_a`` matches ``depth/.*/adapter/.*``.
 Everything else is frozen: ``partition_optimizer`` gives it a zero update and no optimizer
 state (``optax.partition`` + ``optax.set_to_zero``). ``optax.masked`` alone would not do: it
-passes the raw gradient through as the update of the unmasked leaves (jax_notes.md §3.1).
+passes the raw gradient through as the update of the unmasked leaves (docs/reference.md §6.2).
 """
 
 from __future__ import annotations

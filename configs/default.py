@@ -93,7 +93,7 @@ def get_config() -> ml_collections.ConfigDict:
       'max_depth': 150.0,
       # none: the [0, 1] frame as is (the reference); imagenet: DA V2's own input normalisation.
       'input_normalization': 'none',
-      # Test-only overrides of the variant's sizes (None = the variant's real size).
+      # Overrides of the variant's sizes for the demo and tests (None = the variant's real size).
       'width': None, 'depth': None, 'num_heads': None, 'features': None,
       'out_channels': None, 'out_indices': None,
       'adapter': adapter_config('domora', DEPTH_RANKS),
@@ -136,7 +136,7 @@ def get_config() -> ml_collections.ConfigDict:
       'optical_flow': (r'optical_flow/.*',),
   })
 
-  # ---------------------------------------------------------------- loss (protocols.md §1.4)
+  # ---------------------------------------------------------------- loss (docs/reference.md §2.3)
   c.loss = ml_collections.ConfigDict({
       'ssim_weight': 0.9,  # reprojection = 0.9 (1 - MS-SSIM) + 0.1 L1
       'transform_constraint_weight': 0.01,

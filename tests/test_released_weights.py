@@ -4,9 +4,9 @@ against a PyTorch transcription of the reference's depth and pose wrappers.
 Depth: HF transformers' DA V2 modules with the reference's ``Vector_MoRA(DoRA(Linear))`` on query
 and value, under ``model_depth.`` (``Endo_FASt3r_depth``). Pose: mini-dust3r's CroCo blocks
 wired as Reloc3r (tests/pose_torch_reference.py) with the same wrappers on every self-attention
-``qkv`` and the axis-angle head. DoRA and MoRA are written here from endofast3r_reference.md
-§2.1-2.2, and every adapter tensor is random and non-zero. Both are saved with ``torch.save`` in
-the released naming (§2.4; the transformers 4.x hub names ``attention.attention.query``).
+``qkv`` and the axis-angle head. DoRA and MoRA are written here from docs/reference.md
+§1.1, and every adapter tensor is random and non-zero. Both are saved with ``torch.save`` in
+the released naming (§1.3; the transformers 4.x hub names ``attention.attention.query``).
 The default suite runs 4 DINOv2 blocks and 2 + 2 Reloc3r blocks at the real widths; the slow
 test runs the full-size model of configs/scared.py.
 """
@@ -246,7 +246,7 @@ def test_init_from_fills_every_network_from_the_folder(release):
   shapes = jax.eval_shape(lambda r: model_lib.init_variables(model, r, config),
                           jax.random.PRNGKey(0))
   template = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), shapes)
-  loaded = model_lib.load_pretrained(template, config.model, str(folder))
+  loaded = pretrained.load_pretrained(template, config.model, str(folder))
   pose = common.read_state_dict(folder / 'pose.pth')
   np.testing.assert_array_equal(loaded['params']['pose']['head']['fc_rot']['kernel'],
                                 pose['pose_head.fc_rot.weight'].T)
@@ -325,7 +325,7 @@ def test_a_missing_file_is_named_before_anything_is_read(release, tmp_path):
   [problem] = preflight.checkpoint_problems(config.model, str(folder))
   assert problem.startswith('model.pose.checkpoint: leave empty with init_from')
   with pytest.raises(ConfigError, match='model.pose.checkpoint'):
-    model_lib.load_pretrained({}, config.model, str(folder))
+    pretrained.load_pretrained({}, config.model, str(folder))
 
 
 @pytest.mark.slow

@@ -1,6 +1,6 @@
 """The two-phase train step, written for one device, and its data-parallel jit wrapper.
 
-On each batch (endofast3r_reference.md §5.2-§5.3): first the optical-flow phase updates the
+On each batch (docs/reference.md §2.3-§2.4): first the optical-flow phase updates the
 flow networks, then the main phase, with the flow networks already updated and their new
 BatchNorm statistics, updates the depth, pose and appearance-flow trainables.
 
@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from endofast3r_jax.data import pipeline
 from endofast3r_jax.training.state import TrainState
 
 PyTree = Any
@@ -141,9 +142,7 @@ class DataParallel:
     return NamedSharding(self.mesh, P('data'))
 
   def check_batch_size(self, global_batch: int) -> None:
-    if global_batch % self.num_devices:
-      raise ValueError(f'config.optim.batch_size={global_batch} is not divisible by the '
-                       f'{self.num_devices} devices of the data mesh')
+    pipeline.check_batch_splits(global_batch, self.num_devices, 'devices of the data mesh')
 
   def replicate(self, tree: PyTree) -> PyTree:
     """Places host or device values replicated on every device (same value on every host)."""

@@ -52,7 +52,7 @@ def get_config():
   pose.dec_width, pose.dec_depth, pose.dec_heads = 64, 2, 2
   pose.head_width = 64
   # A random-init Reloc3rX head at the reference's 0.001 predicts ~5e-4 of motion and cannot grow
-  # to the synthetic camera's in 160 steps; 0.03 starts it at about the right translation and
+  # to the synthetic camera's within the run; 0.03 starts it at about the right translation and
   # rotation for depths inside [min_depth, max_depth]. Monodepth2's input order lets one forward
   # motion have one sign (README, "The embedded demo").
   pose.head_output_scale = 0.03
@@ -64,14 +64,14 @@ def get_config():
   config.model.flow.decoder_channels = (8, 16, 16, 32, 64)
 
   config.optim.batch_size = 4
-  config.optim.epochs = 5
-  config.optim.steps_per_epoch = 40
-  config.optim.lr_step_epochs = 4
+  config.optim.epochs = 6
+  config.optim.steps_per_epoch = 50
+  config.optim.lr_step_epochs = 5
   config.optim.learning_rate = 1e-4  # the paper's; 3e-4 wrecks the pretrained neck and head
 
-  config.checkpoint.every_steps = 40
+  config.checkpoint.every_steps = 50
   config.logging.every_steps = 10
-  config.logging.images_every_steps = 40
+  config.logging.images_every_steps = 50
   config.eval.batch_size = 8
   # The zero-shot rows run the foundation models at the demo's size (128x160 -> 126x154 for DA V2).
   config.eval.zero_shot_depth_input_size = 126

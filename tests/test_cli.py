@@ -200,3 +200,20 @@ def test_jax_compilation_cache_dir_wins_over_the_config(tmp_path):
   proc = _run('-c', CACHED, str(tmp_path / 'config'), **{compile_cache.ENV_VAR: str(own)})
   assert proc.stdout.splitlines() == [str(own)] * 2
   assert not (tmp_path / 'config').exists()
+
+
+def test_eval_and_train_name_a_missing_released_file(tmp_path):
+  """eval.py --weights_folder (run) and train.py's --config.init_from (its checks) name the
+  file before anything is built."""
+  (tmp_path / 'depth_model.pth').write_bytes(b'')
+  data = tmp_path / 'data'
+  data.mkdir()
+  missing = f'{tmp_path / "pose.pth"} not found'
+  proc = _run('eval.py', '--config=configs/scared.py', f'--weights_folder={tmp_path}',
+              f'--config.data.root={data}')
+  assert proc.returncode == 1 and 'Traceback' not in proc.stderr, proc.stderr
+  assert f'error: --weights_folder: {missing}' in proc.stderr, proc.stderr
+  config = scared.get_config()
+  config.data.root, config.init_from = str(tmp_path / 'no_data'), str(tmp_path)
+  problems = preflight.train_problems(config)
+  assert f'init_from: {missing}' in '\n'.join(problems)

@@ -114,3 +114,8 @@ def test_remat_matches_and_gradients_reach_neck_and_head(rng):
 def test_unknown_head_is_an_error(rng):
   with pytest.raises(ValueError, match='depth head'):
     _tiny(head='metric').init(jax.random.key(0), jnp.zeros((1, 28, 28, 3)))
+
+
+def test_zero_shot_size_rule():
+  assert depth_anything.zero_shot_input_size(480, 640) == (518, 686)
+  assert depth_anything.zero_shot_input_size(256, 320) == (518, 644)

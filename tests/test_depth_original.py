@@ -106,10 +106,6 @@ def test_preprocessing_matches_image2tensor(original, hw, rng):
   np.testing.assert_allclose(out, ref.permute(0, 2, 3, 1).numpy(), rtol=0, atol=1e-6)
 
 
-def test_zero_shot_size_rule():
-  assert depth_anything.zero_shot_input_size(480, 640) == (518, 686)
-  assert depth_anything.zero_shot_input_size(256, 320) == (518, 644)
-
 
 def test_postprocessing_matches_infer_image(rng):
   disparity = rng.uniform(0, 3, (2, 37 * 14, 49 * 14)).astype(np.float32)

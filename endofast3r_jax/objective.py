@@ -11,8 +11,8 @@ Every batch runs two phases, as the reference's end-to-end trainer does
 
 Both are pure functions of ``(params, batch_stats, batch, rng)`` returning ``(loss, aux)`` with
 ``aux = {'metrics': {name: scalar}, 'batch_stats': new, 'outputs': {small arrays}}``.
-Parameters of networks that a phase does not train go through ``stop_gradient``, so their
-gradients are exactly zero and XLA drops their backward pass.
+Which parameters a phase trains is not decided here: the train step stops the gradient of every
+leaf outside the phase's trainable patterns (``config.trainable``, ``training/step.py``).
 
 Notation: target frame 0 = ``frames[:, 0]``; sources f = ``frames[:, 1:]`` (config order 0, −1, 1).
 Networks see ``frames_aug``; warping and losses use the raw ``frames``.
@@ -72,10 +72,6 @@ def _frames(batch: dict) -> tuple[jnp.ndarray, jnp.ndarray]:
 
 def _variables(params: Params, batch_stats: Params) -> dict:
   return {'params': params, 'batch_stats': batch_stats}
-
-
-def _freeze_except(params: Params, trained: tuple[str, ...]) -> Params:
-  return {k: (v if k in trained else jax.lax.stop_gradient(v)) for k, v in params.items()}
 
 
 def _sources(frames: jnp.ndarray) -> jnp.ndarray:
@@ -288,7 +284,6 @@ def flow_phase_loss(params: Params, batch_stats: Params, batch: dict, rng: jax.A
   trained; appearance flow in eval mode) and :func:`flow_phase_objective`."""
   del rng  # the flow nets have no dropout
   frames, frames_aug = _frames(batch)
-  params = _freeze_except(params, ('optical_flow',))
   _check_scales(loss_cfg, NUM_FLOW_SCALES)
   flow_outputs, new_stats = _flow_outputs(model, params, batch_stats, frames, frames_aug,
                                           train_flow=True, train_appearance=False,
@@ -387,7 +382,6 @@ def main_phase_loss(params: Params, batch_stats: Params, batch: dict, rng: jax.A
   frames, frames_aug = _frames(batch)
   K, K_inv = jnp.asarray(batch['K']), jnp.asarray(batch['K_inv'])
   chex.assert_shape([K, K_inv], (frames.shape[0], 3, 3))
-  params = _freeze_except(params, ('depth', 'pose', 'appearance_flow'))
   depth_rng, pose_rng = jax.random.split(rng)
   variables = _variables(params, batch_stats)
   disps = model.apply(variables, frames_aug[:, 0], train=True, method=EndoFASt3r.disparities,

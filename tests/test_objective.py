@@ -21,6 +21,8 @@ from endofast3r_jax.models.endofast3r import EndoFASt3r, build_model, init_varia
 from endofast3r_jax.models.reloc3r import Reloc3r
 from endofast3r_jax.models.flow import FlowNet
 from endofast3r_jax.models.resnet import BatchNorm
+from endofast3r_jax.training import optim, partition
+from endofast3r_jax.training import step as step_lib
 
 
 class TinyDepth(nn.Module):
@@ -80,9 +82,11 @@ def _batch(rng, b, h, w) -> dict:
           'K_inv': np.stack([np.linalg.inv(K)] * b)}
 
 
-def _grad_fn(phase, model, loss_cfg, counter):
+def _grad_fn(phase, model, loss_cfg, counter, trainable=(r'.*',)):
+  """The phase's loss and gradients, frozen outside ``trainable`` as the train step does."""
   def loss(params, batch_stats, batch, rng):
     counter.append(1)  # runs at trace time only
+    params = step_lib.freeze(params, partition.trainable_mask(params, trainable))
     return phase(params, batch_stats, batch, rng, model=model, loss_cfg=loss_cfg)
   return jax.jit(jax.value_and_grad(loss, has_aux=True))
 
@@ -100,13 +104,14 @@ def _changed(a, b) -> bool:
 def _run_phases(rng, b, h, w, real_flow=False):
   config = default.get_config()
   config.data.height, config.data.width = h, w
+  config.trainable.depth, config.trainable.pose = (r'depth/.*',), (r'pose/.*',)  # no adapters
   model = _model(real_flow=real_flow)
   variables = init_variables(model, jax.random.PRNGKey(0), config)
   params, stats = variables['params'], variables['batch_stats']
   results = {}
   for name, phase in (('flow', objective.flow_phase_loss), ('main', objective.main_phase_loss)):
     traces = []
-    fn = _grad_fn(phase, model, config.loss, traces)
+    fn = _grad_fn(phase, model, config.loss, traces, optim.phase_patterns(config)[name])
     (loss, aux), grads = fn(params, stats, _batch(rng, b, h, w), jax.random.PRNGKey(1))
     (loss2, _), _ = fn(params, stats, _batch(rng, b, h, w), jax.random.PRNGKey(2))
     results[name] = (loss, loss2, aux, grads, len(traces))

@@ -63,7 +63,8 @@ def test_mask_is_a_full_match_of_the_config_patterns():
 def test_partitioned_adam_freezes_bitwise_and_keeps_no_frozen_state():
   params = _tree()
   tx = partition.partition_optimizer(
-      optax.chain(optax.clip_by_global_norm(1.0), optax.adam(1e-2)), params, PATTERNS)
+      optax.chain(optax.clip_by_global_norm(1.0), optax.adam(1e-2)),
+      partition.trainable_mask(params, PATTERNS))
   state = tx.init(params)
   frozen_shapes = {tuple(v.shape) for k, v in _flat(params).items() if k in FROZEN}
   state_shapes = {tuple(x.shape) for x in jax.tree_util.tree_leaves(state) if hasattr(x, 'shape')}
@@ -92,7 +93,7 @@ def test_global_norm_clip_sees_only_trainable_leaves():
   params = {'a': jnp.ones(3), 'frozen': jnp.ones(2)}
   grads = {'a': jnp.full(3, 0.1), 'frozen': jnp.full(2, 1e3)}
   tx = partition.partition_optimizer(optax.chain(optax.clip_by_global_norm(1.0), optax.sgd(1.0)),
-                                     params, ['a'])
+                                     partition.trainable_mask(params, ['a']))
   updates, _ = tx.update(grads, tx.init(params), params)
   np.testing.assert_allclose(updates['a'], -grads['a'], rtol=1e-6)  # norm 0.17 < 1: unclipped
   np.testing.assert_array_equal(updates['frozen'], 0.0)

@@ -40,9 +40,9 @@ def _main_loss(params, batch_stats, batch, rng):
 
 
 def _setup(params, lr=1e-1, steps_per_epoch=2, lr_step_epochs=1):
+  masks = {name: partition.trainable_mask(params, PATTERNS[name]) for name in PATTERNS}
   phases = tuple(
-      step_lib.Phase(name, fn, optim.phase_optimizer(params, PATTERNS[name], 1.0),
-                     partition.trainable_mask(params, PATTERNS[name]))
+      step_lib.Phase(name, fn, masks[name], optim.phase_optimizer(masks[name], 1.0, lr))
       for name, fn in (('flow', _flow_loss), ('main', _main_loss)))
   schedule = optim.step_lr_schedule(lr, lr_step_epochs, 0.1, steps_per_epoch)
   state = state_lib.create({'params': params, 'batch_stats': {'count': jnp.zeros(())}},

@@ -116,13 +116,14 @@ def initialize_distributed(devices_cfg: ml_collections.ConfigDict) -> None:
 
 def build_phases(task: Task, params: PyTree,
                  optim_cfg: ml_collections.ConfigDict) -> tuple[step_lib.Phase, ...]:
-  """The two phases, each with its clipped Adam and trainable mask over ``params``' structure."""
+  """The two phases, each with its trainable mask over ``params``' structure and its clipped
+  Adam on that mask."""
   losses = {'flow': task.flow_loss, 'main': task.main_loss}
+  masks = {name: partition.trainable_mask(params, task.patterns[name]) for name in optim.PHASES}
   return tuple(
-      step_lib.Phase(name=name, loss_fn=losses[name],
-                     tx=optim.phase_optimizer(params, task.patterns[name],
-                                              optim_cfg.grad_clip_norm),
-                     mask=partition.trainable_mask(params, task.patterns[name]))
+      step_lib.Phase(name=name, loss_fn=losses[name], mask=masks[name],
+                     tx=optim.phase_optimizer(masks[name], optim_cfg.grad_clip_norm,
+                                              optim_cfg.learning_rate))
       for name in optim.PHASES)
 
 

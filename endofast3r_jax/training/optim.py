@@ -8,15 +8,15 @@ Endo-FASt3r (endofast3r_reference.md §6.1) trains with two Adams on every batch
 Both use lr 1e-4, torch ``StepLR(step_size=10 epochs, gamma=0.1)`` stepped once per epoch and
 ``clip_grad_norm_(1.0)``. Only the trainable partition (regexes of ``config.trainable``) moves.
 
-The learning rate is applied by the train step from the *global* step (``lr(step) * update``)
-instead of living inside the optax chain: optax's schedule counter only advances on applied
-updates, so after a skipped non-finite update it would drift from the epoch-based StepLR, which
-depends on the step alone.
+The learning rate is an injected hyperparameter (``optax.inject_hyperparams``) that the train
+step sets from the *global* step before each update, instead of a schedule inside the chain:
+optax's schedule counter only advances on applied updates, so after a skipped non-finite update
+it would drift from the epoch-based StepLR, which depends on the step alone.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from typing import Any
 
 import ml_collections
 import optax
@@ -55,24 +55,18 @@ def schedule_from_config(optim_cfg: ml_collections.ConfigDict,
                           steps_per_epoch)
 
 
-def adam_direction(grad_clip_norm: float | None) -> optax.GradientTransformation:
-  """Clip by global norm, then the Adam direction m_hat / (sqrt(v_hat) + eps), before the lr.
+def phase_optimizer(mask: Any, grad_clip_norm: float | None,
+                    learning_rate: float) -> optax.GradientTransformation:
+  """One phase's clipped Adam on the leaves where ``mask`` (zero update, no state elsewhere).
 
-  optax clips to ``g * c / max(|g|, c)``; torch's ``clip_grad_norm_`` uses ``c / (|g| + 1e-6)``:
-  the two differ by < 1e-6 relative, only on clipped steps.
+  ``learning_rate`` is the injected hyperparameter's initial value; the train step overwrites
+  it every step. The global-norm clip sees only the trainable leaves, as torch's
+  ``clip_grad_norm_`` over the optimizer's parameters does. optax clips to
+  ``g * c / max(|g|, c)``, torch to ``g * c / (|g| + 1e-6)``: the two differ by < 1e-6
+  relative, only on clipped steps.
   """
-  parts = []
-  if grad_clip_norm:
-    parts.append(optax.clip_by_global_norm(grad_clip_norm))
-  parts.append(optax.scale_by_adam(b1=0.9, b2=0.999, eps=1e-8))
-  return optax.chain(*parts)
-
-
-def phase_optimizer(params, patterns: Sequence[str],
-                    grad_clip_norm: float | None) -> optax.GradientTransformation:
-  """One phase's optimizer over the full params tree: frozen leaves get no state, zero update.
-
-  The global-norm clip inside sees only the trainable leaves, as torch's ``clip_grad_norm_``
-  over the optimizer's parameters does.
-  """
-  return partition.partition_optimizer(adam_direction(grad_clip_norm), params, tuple(patterns))
+  clip = [optax.clip_by_global_norm(grad_clip_norm)] if grad_clip_norm else []
+  adam = optax.chain(
+      *clip, optax.scale_by_adam(b1=0.9, b2=0.999, eps=1e-8),
+      optax.inject_hyperparams(optax.scale_by_learning_rate)(learning_rate=learning_rate))
+  return partition.partition_optimizer(adam, mask)

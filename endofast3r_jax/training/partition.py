@@ -2,9 +2,11 @@
 
 A leaf is trainable when any pattern *fully* matches its path (``re.fullmatch``), e.g.
 ``depth/backbone/encoder/layer_3/attention/query/adapter/lora_a`` matches ``depth/.*/adapter/.*``.
-Everything else is frozen: ``partition_optimizer`` gives it a zero update and no optimizer
-state (``optax.partition`` + ``optax.set_to_zero``). ``optax.masked`` alone would not do: it
-passes the raw gradient through as the update of the unmasked leaves (jax_notes.md §3.1).
+Everything else is frozen. The bool pytree of :func:`trainable_mask` is the one record of a
+phase's partition: the train step stops the gradient at its frozen leaves, and
+:func:`partition_optimizer` gives them a zero update and no optimizer state (``optax.partition``
++ ``optax.set_to_zero``). ``optax.masked`` alone would not do: it passes the raw gradient
+through as the update of the unmasked leaves (jax_notes.md §3.1).
 """
 
 from __future__ import annotations
@@ -63,12 +65,6 @@ def trainable_mask(params: Any, patterns: Patterns) -> Any:
       lambda path, _: any(c.fullmatch(path_str(path)) for c in compiled), params)
 
 
-def labels(params: Any, patterns: Patterns) -> Any:
-  """'trainable' / 'frozen' per leaf, for ``optax.partition``."""
-  return jax.tree_util.tree_map(lambda t: TRAINABLE if t else FROZEN,
-                                trainable_mask(params, patterns))
-
-
 def unmatched_patterns(params: Any, patterns: Patterns) -> tuple[str, ...]:
   """The patterns that select no leaf of ``params`` (usually a typo in the config)."""
   paths = [path_str(p) for p, _ in jax.tree_util.tree_flatten_with_path(params)[0]]
@@ -76,15 +72,15 @@ def unmatched_patterns(params: Any, patterns: Patterns) -> tuple[str, ...]:
                if not any(c.fullmatch(s) for s in paths))
 
 
-def partition_optimizer(tx: optax.GradientTransformation, params: Any,
-                        patterns: Patterns) -> optax.GradientTransformation:
-  """``tx`` on the trainable leaves; zero update and no state on the frozen ones.
+def partition_optimizer(tx: optax.GradientTransformation,
+                        mask: Any) -> optax.GradientTransformation:
+  """``tx`` on the leaves where ``mask`` is True; zero update and no state on the others.
 
   Anything inside ``tx`` that reduces over the tree (e.g. ``clip_by_global_norm``) sees only
   the trainable leaves, like torch's ``clip_grad_norm_`` over the optimizer's parameters.
   """
-  return optax.partition({TRAINABLE: tx, FROZEN: optax.set_to_zero()},
-                         labels(params, patterns))
+  labels = jax.tree_util.tree_map(lambda t: TRAINABLE if t else FROZEN, mask)
+  return optax.partition({TRAINABLE: tx, FROZEN: optax.set_to_zero()}, labels)
 
 
 def count(params: Any, mask: Any | None = None) -> int:

@@ -35,15 +35,19 @@ StepFn = Callable[[TrainState, Mapping[str, jax.Array]],
 
 @dataclasses.dataclass(frozen=True)
 class Phase:
-  """One phase of the step: its loss, optimizer and static trainable mask (bool pytree)."""
+  """One phase of the step: its loss, its trainable mask and the optimizer built on that mask.
+
+  ``mask`` (a bool pytree shaped like the params, ``partition.trainable_mask``) does both jobs
+  of freezing: frozen leaves get no gradient (:func:`freeze`) and ``tx`` gives them no update.
+  """
   name: str
   loss_fn: LossFn
-  tx: optax.GradientTransformation
   mask: PyTree
+  tx: optax.GradientTransformation
 
 
-def _freeze(params: PyTree, mask: PyTree) -> PyTree:
-  # No gradient flows into frozen weights, so XLA never computes their weight gradients.
+def freeze(params: PyTree, mask: PyTree) -> PyTree:
+  """``stop_gradient`` on the leaves where ``mask`` is False, so XLA drops their backward."""
   return jax.tree.map(lambda m, p: p if m else jax.lax.stop_gradient(p), mask, params)
 
 
@@ -67,13 +71,14 @@ def _run_phase(phase: Phase, lr: jax.Array, params: PyTree, batch_stats: PyTree,
   """One optimizer step; a non-finite loss or gradient leaves everything as it was."""
 
   def loss_of(p):
-    return phase.loss_fn(_freeze(p, phase.mask), batch_stats, batch, rng)
+    return phase.loss_fn(freeze(p, phase.mask), batch_stats, batch, rng)
 
   (loss, aux), grads = jax.value_and_grad(loss_of, has_aux=True)(params)
   trainable_grads = _trainable_leaves(grads, phase.mask)
   ok = jnp.isfinite(loss) & _all_finite(trainable_grads)
-  direction, new_opt_state = phase.tx.update(grads, opt_state, params)
-  new_params = jax.tree.map(lambda m, p, d: p - lr * d if m else p, phase.mask, params, direction)
+  updates, new_opt_state = phase.tx.update(
+      grads, optax.tree_utils.tree_set(opt_state, learning_rate=lr), params)
+  new_params = optax.apply_updates(params, updates)
   new_batch_stats = aux.get('batch_stats', batch_stats)
   params, batch_stats, opt_state = _select(
       ok, (new_params, new_batch_stats, new_opt_state), (params, batch_stats, opt_state))

@@ -6,11 +6,12 @@ atomically, so a run killed mid-save leaves the previous checkpoints intact):
 - ``params``: ``{'params', 'batch_stats'}``, the model variables: all that evaluation and export
   need (:func:`restore_params`);
 - ``train``: the rest of the train state (both optimizer states, step, RNG key, skip counters);
-- ``data``: the data position (JSON: step, epoch, steps per epoch, best metric so far);
+- ``data``: the data position (JSON: step, epoch, steps per epoch, global batch);
 - ``config``: the run's config (JSON).
 
 The params are stored once, in ``params``; a full restore reads both items. Kept: the latest
-``checkpoint.keep`` checkpoints plus the best one by ``checkpoint.best_metric``.
+``checkpoint.keep`` checkpoints plus the best one by ``checkpoint.best_metric``. Orbax keeps
+the validation metrics saved with each checkpoint, and is the one record of the best step.
 Restores take an abstract target with shardings, so they land on any device count.
 """
 
@@ -52,6 +53,10 @@ def _best_mode(best_metric: str) -> str:
   return 'max' if best_metric in HIGHER_IS_BETTER else 'min'
 
 
+def _best_options(best_metric: str) -> dict[str, Any]:
+  return {'best_fn': _metric_fn(best_metric), 'best_mode': _best_mode(best_metric)}
+
+
 def checkpoint_dir(path: str) -> str:
   """The manager directory for a workdir or for a checkpoint directory itself."""
   path = os.path.abspath(path)
@@ -80,8 +85,8 @@ class Checkpointer:
     ])
     options = ocp.CheckpointManagerOptions(
         save_interval_steps=1, preservation_policy=preservation,
-        best_fn=_metric_fn(best_metric), best_mode=_best_mode(best_metric),
-        enable_async_checkpointing=async_save, cleanup_tmp_directories=True)
+        enable_async_checkpointing=async_save, cleanup_tmp_directories=True,
+        **_best_options(best_metric))
     self.directory = os.path.join(os.path.abspath(workdir), CHECKPOINT_SUBDIR)
     self.manager = ocp.CheckpointManager(self.directory, options=options,
                                          handler_registry=_registry())
@@ -94,8 +99,13 @@ class Checkpointer:
   def latest_step(self) -> int | None:
     return self.manager.latest_step()
 
-  def best_step(self) -> int | None:
-    return self.manager.best_step()
+  def best(self) -> tuple[int | None, float | None]:
+    """The best step by ``best_metric`` and its value, once the pending saves are written."""
+    self.manager.wait_until_finished()
+    step = self.manager.best_step()
+    if step is None:
+      return None, None
+    return step, _metric_fn(self.best_metric)(self.manager.metrics(step))
 
   def save(self, state: TrainState, *, data_position: Mapping[str, Any],
            config_json: Mapping[str, Any], metrics: Mapping[str, float] | None = None) -> None:
@@ -131,9 +141,11 @@ class Checkpointer:
     self.manager.close()
 
 
-def _read_only_manager(directory: str) -> ocp.CheckpointManager:
-  return ocp.CheckpointManager(directory, options=ocp.CheckpointManagerOptions(read_only=True),
-                               handler_registry=_registry())
+def _read_only_manager(directory: str, best_metric: str | None = None) -> ocp.CheckpointManager:
+  best = _best_options(best_metric) if best_metric else {}
+  return ocp.CheckpointManager(
+      directory, options=ocp.CheckpointManagerOptions(read_only=True, **best),
+      handler_registry=_registry())
 
 
 def restore_config(path: str, step: int | None = None) -> dict[str, Any]:
@@ -146,9 +158,8 @@ def restore_config(path: str, step: int | None = None) -> dict[str, Any]:
 
 def _resolve_step(manager: ocp.CheckpointManager, directory: str, step: int | str | None) -> int:
   if step == 'best':
-    config = manager.restore(manager.latest_step(),
-                             args=ocp.args.Composite(data=ocp.args.JsonRestore()))['data']
-    step = config.get('best_step')
+    best_metric = restore_config(directory)['checkpoint']['best_metric']
+    step = _read_only_manager(directory, best_metric).best_step()
   elif step is None:
     step = manager.latest_step()
   if step is None:

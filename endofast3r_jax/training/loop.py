@@ -1,7 +1,9 @@
 """``train_and_evaluate``: the whole run, from initialisation or a checkpoint to the summary.
 
-Sections, in order: devices → task (model, objective, data) → state (restore or init) →
-compiled step → loop (step, logging, images, checkpoints, validation every epoch) → summary.
+Sections, in order: devices → task and state (restore or init) → step, writers, data → loop
+(step, logging, images, validation every epoch, checkpoints) → summary. The host side of the
+finished steps (skip guard, logging window, validations) is one ``_Reporter``; the best step is
+orbax's record (``Checkpointer.best``).
 
 Resume order: the latest checkpoint in ``<workdir>/checkpoints`` if there is one (or an error
 with ``resume=True`` if there is none), else a fresh initialisation from the config's
@@ -12,7 +14,7 @@ resumed run is bitwise the uninterrupted one.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator
 import dataclasses
 import functools
 import json
@@ -127,16 +129,6 @@ def build_phases(task: Task, params: PyTree,
       for name in optim.PHASES)
 
 
-def _is_better(metric: str, value: float, best: float | None) -> bool:
-  if best is None:
-    return True
-  return value > best if metric in ckpt_lib.HIGHER_IS_BETTER else value < best
-
-
-def _to_host(tree: PyTree) -> PyTree:
-  return jax.tree.map(lambda x: np.asarray(jax.device_get(x)), tree)
-
-
 class _Validator:
   """AbsRel with per-image median scaling on the validation split (depth_metrics protocol)."""
 
@@ -167,8 +159,64 @@ class _Validator:
     return acc.summary() if acc.errors else {}
 
 
-def _config_json(config: ml_collections.ConfigDict) -> dict[str, Any]:
-  return json.loads(config.to_json_best_effort())
+@dataclasses.dataclass
+class _Reporter:
+  """The host side of finished steps: the skip guard, the logging window, the validations,
+  and the end-of-run summary built from them."""
+  config: ml_collections.ConfigDict
+  steps_per_epoch: int
+  writer: metrics_writer.MetricsWriter
+  bar: progress.ProgressBar
+  checkpointer: ckpt_lib.Checkpointer
+  window: list[dict[str, float]] = dataclasses.field(default_factory=list)
+  last_train: dict[str, float] = dataclasses.field(default_factory=dict)
+  evals: list[tuple[int, dict[str, float]]] = dataclasses.field(default_factory=list)
+
+  def train_step(self, step: int, metrics: dict[str, jax.Array], outputs: dict[str, jax.Array],
+                 frames: np.ndarray | None) -> None:
+    host = {k: float(v) for k, v in jax.device_get(metrics).items()}
+    self.last_train = host
+    self._guard_skips(step, host)
+    self.window.append(host)
+    self.bar.update(1, {'loss': host['main/loss'], 'flow': host['flow/loss']})
+    if (step % self.config.logging.every_steps == 0
+        or step == self.config.optim.epochs * self.steps_per_epoch):
+      means = {k: float(np.mean([w[k] for w in self.window])) for k in host}
+      means.update(lr=host['lr'], total_skips=host['total_skips'])
+      self.writer.scalars(step, means, 'train')
+      self.window.clear()
+    if frames is not None and 'disp0' in outputs:
+      self.writer.depth_images(step, np.asarray(jax.device_get(outputs['disp0'])), frames)
+
+  def _guard_skips(self, step: int, host: dict[str, float]) -> None:
+    if not host['skipped']:
+      return
+    log.warning('step %d: non-finite loss or gradient, update skipped (%d in a row, %d in '
+                'total)', step, host['consecutive_skips'], host['total_skips'])
+    limit = self.config.optim.max_consecutive_skips
+    if host['consecutive_skips'] >= limit:
+      raise TrainingDivergedError(
+          f'stopping at step {step}: {int(host["consecutive_skips"])} updates in a row had a '
+          f'non-finite loss or gradient (optim.max_consecutive_skips={limit}). The last good '
+          f'checkpoint is step {self.checkpointer.latest_step()} in '
+          f'{self.checkpointer.directory}; check the data and consider a lower '
+          'optim.learning_rate.')
+
+  def validation(self, step: int, metrics: dict[str, float]) -> None:
+    self.evals.append((step, metrics))
+    self.writer.scalars(step, metrics, 'val')
+    log.info('epoch %d (step %d): val %s', step // self.steps_per_epoch, step,
+             ', '.join(f'{k}={v:.4f}' for k, v in metrics.items()
+                       if k in depth_metrics.METRIC_NAMES))
+
+  def summary(self, workdir: str, first_step: int, state: state_lib.TrainState, seconds: float,
+              best: tuple[int | None, float | None]) -> progress.RunSummary:
+    return progress.RunSummary(
+        workdir=workdir, first_step=first_step, last_step=int(jax.device_get(state.step)),
+        seconds=seconds, total_skips=int(jax.device_get(state.total_skips)),
+        last_train=self.last_train, evals=self.evals,
+        best_metric=self.config.checkpoint.best_metric, best_step=best[0], best_value=best[1],
+        checkpoint_dir=self.checkpointer.directory)
 
 
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
@@ -214,10 +262,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
   if resume is False and latest is not None:
     raise FileExistsError(f'{checkpointer.directory} already holds step {latest}; resume or '
                           'choose another workdir')
-  best = {'step': None, 'value': None}
   if latest is not None:
     state, position = checkpointer.restore(abstract_state, latest)
-    best = {'step': position.get('best_step'), 'value': position.get('best_value')}
     if position.get('steps_per_epoch') not in (None, steps_per_epoch):
       log.warning('resuming with %d steps per epoch; the checkpoint was written with %s',
                   steps_per_epoch, position['steps_per_epoch'])
@@ -238,56 +284,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
   batches = task.train_batches(start_step, jax.process_index(), jax.process_count())
   bar = progress.ProgressBar(total_steps, start_step,
                              enabled=config.logging.progress_bar and is_main)
-  config_json = _config_json(config)
-  evals: list[tuple[int, dict[str, float]]] = []
-  last_train: dict[str, float] = {}
-  window: list[dict[str, float]] = []
-
-  def position(step: int) -> dict[str, Any]:
-    return {'step': step, 'epoch': step // steps_per_epoch, 'steps_per_epoch': steps_per_epoch,
-            'global_batch': config.optim.batch_size, 'best_step': best['step'],
-            'best_value': best['value'], 'best_metric': config.checkpoint.best_metric}
-
-  def handle(step: int, metrics: dict[str, jax.Array], outputs, frames) -> None:
-    """Host-side work for a finished step (fetched one step late, so dispatch never waits)."""
-    nonlocal last_train
-    host = {k: float(v) for k, v in _to_host(metrics).items()}
-    last_train = host
-    if host['skipped']:
-      log.warning('step %d: non-finite loss or gradient, update skipped (%d in a row, %d in '
-                  'total)', step, host['consecutive_skips'], host['total_skips'])
-      if host['consecutive_skips'] >= config.optim.max_consecutive_skips:
-        raise TrainingDivergedError(
-            f'stopping at step {step}: {int(host["consecutive_skips"])} updates in a row had a '
-            f'non-finite loss or gradient (optim.max_consecutive_skips='
-            f'{config.optim.max_consecutive_skips}). The last good checkpoint is step '
-            f'{checkpointer.latest_step()} in {checkpointer.directory}; check the data and '
-            'consider a lower optim.learning_rate.')
-    window.append(host)
-    bar.update(1, {'loss': host['main/loss'], 'flow': host['flow/loss']})
-    if step % config.logging.every_steps == 0 or step == total_steps:
-      means = {k: float(np.mean([w[k] for w in window])) for k in host}
-      means.update(lr=host['lr'], total_skips=host['total_skips'])
-      writer.scalars(step, means, 'train')
-      window.clear()
-    if (config.logging.images_every_steps and step % config.logging.images_every_steps == 0
-        and 'disp0' in outputs):
-      writer.depth_images(step, np.asarray(jax.device_get(outputs['disp0'])), frames)
-
-  def record_validation(step: int, val_metrics: dict[str, float], track_best: bool = True) -> None:
-    nonlocal best
-    evals.append((step, val_metrics))
-    writer.scalars(step, val_metrics, 'val')
-    value = val_metrics[config.checkpoint.best_metric]
-    if track_best and _is_better(config.checkpoint.best_metric, value, best['value']):
-      best = {'step': step, 'value': float(value)}
-    log.info('epoch %d (step %d): val %s', step // steps_per_epoch, step,
-             ', '.join(f'{k}={v:.4f}' for k, v in val_metrics.items()
-                       if k in depth_metrics.METRIC_NAMES))
+  reporter = _Reporter(config, steps_per_epoch, writer, bar, checkpointer)
+  config_json = json.loads(config.to_json_best_effort())
+  images_every = config.logging.images_every_steps
 
   # ---------------------------------------------------------------- loop
-  pending = None
-  step = start_step
   with tqdm_logging.logging_redirect_tqdm():
     try:
       if start_step == 0 and config.eval.validate_at_start:
@@ -295,41 +296,35 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
         # checkpoint holds step 0, so it cannot be the best one.
         val_metrics = validate(state.variables)
         if val_metrics:
-          record_validation(0, val_metrics, track_best=False)
-      while step < total_steps:
+          reporter.validation(0, val_metrics)
+      pending = None  # a step's results, fetched one step late so that dispatch never waits
+      for step in range(start_step + 1, total_steps + 1):
         local = next(batches)
         state, metrics, outputs = train_step(state, mesh.shard_batch(local))
-        step += 1
         if pending is not None:
-          handle(*pending)
-        image_step = (config.logging.images_every_steps
-                      and step % config.logging.images_every_steps == 0)
-        pending = (step, metrics, outputs, local['frames'][:, 0] if image_step else None)
+          reporter.train_step(*pending)
+        frames = local['frames'][:, 0] if images_every and step % images_every == 0 else None
+        pending = (step, metrics, outputs, frames)
         epoch_end = step % steps_per_epoch == 0 or step == total_steps
-        if epoch_end or step % config.checkpoint.every_steps == 0:
-          handle(*pending)
-          pending = None
-        val_metrics = None
-        if epoch_end:
-          val_metrics = validate(state.variables)
-          if val_metrics:
-            record_validation(step, val_metrics)
-        if epoch_end or step % config.checkpoint.every_steps == 0:
-          checkpointer.save(state, data_position=position(step), config_json=config_json,
-                            metrics=({k: v for k, v in val_metrics.items()
-                                      if isinstance(v, float) and math.isfinite(v)}
-                                     if val_metrics else None))
+        if not (epoch_end or step % config.checkpoint.every_steps == 0):
+          continue
+        reporter.train_step(*pending)
+        pending = None
+        val_metrics = validate(state.variables) if epoch_end else {}
+        if val_metrics:
+          reporter.validation(step, val_metrics)
+        position = {'step': step, 'epoch': step // steps_per_epoch,
+                    'steps_per_epoch': steps_per_epoch, 'global_batch': config.optim.batch_size}
+        checkpointer.save(state, data_position=position, config_json=config_json,
+                          metrics={k: v for k, v in val_metrics.items()
+                                   if isinstance(v, float) and math.isfinite(v)}
+                          if val_metrics else None)
       if pending is not None:
-        handle(*pending)
+        reporter.train_step(*pending)
+      best = checkpointer.best()
     finally:
       getattr(batches, 'close', lambda: None)()
       bar.close()
       checkpointer.close()
       writer.close()
-
-  summary = progress.RunSummary(
-      workdir=workdir, first_step=start_step, last_step=step,
-      seconds=time.time() - t_start, total_skips=int(jax.device_get(state.total_skips)),
-      last_train=last_train, evals=evals, best_metric=config.checkpoint.best_metric,
-      best_step=best['step'], best_value=best['value'], checkpoint_dir=checkpointer.directory)
-  return summary
+  return reporter.summary(workdir, start_step, state, time.time() - t_start, best)

@@ -121,11 +121,12 @@ def main() -> None:
   from endofast3r_jax import objective  # pylint: disable=g-import-not-at-top
   from endofast3r_jax.models import endofast3r  # pylint: disable=g-import-not-at-top
   model = endofast3r.build_model(config)
+  options = objective.LossOptions(**config.loss)
   task = loop.Task(
       init_variables=lambda rng: endofast3r.init_variables(model, rng, config),
       load_pretrained=lambda v: v,
-      flow_loss=lambda *a: objective.flow_phase_loss(*a, model=model, loss_cfg=config.loss),
-      main_loss=lambda *a: objective.main_phase_loss(*a, model=model, loss_cfg=config.loss),
+      flow_loss=lambda *a: objective.flow_phase_loss(*a, model=model, options=options),
+      main_loss=lambda *a: objective.main_phase_loss(*a, model=model, options=options),
       predict_depth=None, train_batches=None, eval_batches=None, steps_per_epoch=1279,
       patterns=optim.phase_patterns(config))
 

@@ -41,7 +41,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import chex
@@ -132,35 +132,30 @@ def mora_rank_for(rule: str, rank: int, in_features: int, out_features: int,
   raise ValueError(f'mora_rank_rule {rule!r}: expected one of {MORA_RANK_RULES}')
 
 
-def block_specs(adapter_cfg: Mapping[str, Any], in_features: int, out_features: int, *,
-                num_blocks: int | None = None,
+def block_specs(in_features: int, out_features: int, *, kind: str, ranks: Sequence[int],
+                mora_rank_rule: str, mora_type: int, mora_dropout: float, dora_detach_norm: bool,
+                lora_alpha: float | None, num_blocks: int | None = None,
                 gradient_fence: bool = False) -> tuple[AdapterSpec | None, ...]:
-  """One AdapterSpec (or None) per block from an ``adapter_config`` (configs/default.py).
+  """One AdapterSpec (or None) per block; the keywords are an ``adapter_config``'s fields
+  (configs/default.py), e.g. ``block_specs(d_in, d_out, **config.model.depth.adapter)``.
 
   ``in_features``/``out_features`` are those of the adapted projection (the 'budget' rule needs
   them). With ``num_blocks`` the rank list must have exactly that many entries.
   ``gradient_fence`` (``config.precision.gradient_fence``) is set on every spec.
   """
-  kind = adapter_cfg['kind']
-  ranks = tuple(int(r) for r in adapter_cfg['ranks'])
+  ranks = tuple(int(r) for r in ranks)
   if kind not in KINDS:
     raise ValueError(f'adapter kind {kind!r}: expected one of {KINDS}')
   if num_blocks is not None and len(ranks) != num_blocks:
     raise ValueError(f'adapter ranks {ranks} has {len(ranks)} entries for {num_blocks} blocks')
   if kind == 'none':
     return (None,) * len(ranks)
-  mora_type = int(adapter_cfg.get('mora_type', 6))
-  rule = adapter_cfg.get('mora_rank_rule', 'same')
-  specs = []
-  for rank in ranks:
-    mora_rank = (mora_rank_for(rule, rank, in_features, out_features, mora_type)
-                 if kind in _MORA_KINDS else 0)
-    specs.append(AdapterSpec(
-        kind=kind, rank=rank, mora_rank=mora_rank, mora_type=mora_type,
-        mora_dropout=float(adapter_cfg.get('mora_dropout', 0.01)),
-        dora_detach_norm=bool(adapter_cfg.get('dora_detach_norm', False)),
-        lora_alpha=adapter_cfg.get('lora_alpha', None), gradient_fence=gradient_fence))
-  return tuple(specs)
+  return tuple(AdapterSpec(
+      kind=kind, rank=rank, mora_type=int(mora_type), mora_dropout=float(mora_dropout),
+      mora_rank=(mora_rank_for(mora_rank_rule, rank, in_features, out_features, int(mora_type))
+                 if kind in _MORA_KINDS else 0),
+      dora_detach_norm=bool(dora_detach_norm), lora_alpha=lora_alpha,
+      gradient_fence=gradient_fence) for rank in ranks)
 
 
 # ----------------------------------------------------------------------------- MoRA maps

@@ -21,12 +21,12 @@ Networks see ``frames_aug``; warping and losses use the raw ``frames``.
 from __future__ import annotations
 
 from collections.abc import Sequence
+import dataclasses
 from typing import Any
 
 import chex
 import jax
 import jax.numpy as jnp
-import ml_collections
 import numpy as np
 
 from endofast3r_jax import geometry, losses
@@ -35,6 +35,29 @@ from endofast3r_jax.models.flow import NUM_SCALES as NUM_FLOW_SCALES
 from endofast3r_jax.resize import resize_bilinear
 
 Params = dict[str, Any]
+
+
+@dataclasses.dataclass(frozen=True)
+class LossOptions:
+  """``config.loss``, read and checked once where the task is built: ``LossOptions(**config.loss)``
+  (configs/default.py documents each field)."""
+  ssim_weight: float
+  transform_constraint_weight: float
+  transform_smoothness_weight: float
+  disparity_smoothness_weight: float
+  flow_smoothness_weight: float
+  occlusion_threshold: float
+  num_scales: int
+  flow_align_corners: bool
+  pose_input_order: str
+  pose_source: str
+  ground_truth_translation_scale: float
+
+  def __post_init__(self):
+    for field, allowed in (('pose_input_order', ('reference', 'temporal')),
+                           ('pose_source', ('network', 'ground_truth'))):
+      if getattr(self, field) not in allowed:
+        raise ValueError(f'loss.{field} must be one of {allowed}, got {getattr(self, field)!r}')
 
 
 # ------------------------------------------------------------------------------------ helpers
@@ -84,10 +107,12 @@ def _merge(x: jnp.ndarray, axes: int = 2) -> jnp.ndarray:
   return x.reshape((-1,) + x.shape[axes:])
 
 
-def _apply_flow_net(model: EndoFASt3r, params: Params, batch_stats: Params, method, source,
+def _apply_flow_net(model: EndoFASt3r, network: str, params: Params, batch_stats: Params, source,
                     target, train: bool, calls: int) -> tuple[tuple[jnp.ndarray, ...], Params]:
-  """``calls`` flow-net calls stacked along the batch; in training mode each call gets its own
-  BatchNorm statistics and the running averages advance once per call, in stacking order."""
+  """``calls`` calls of ``network`` ('optical_flow' | 'appearance_flow') stacked along the batch;
+  in training mode each call gets its own BatchNorm statistics and the running averages advance
+  once per call, in stacking order."""
+  method = lambda m, *args, **kwargs: getattr(m, network)(*args, **kwargs)
   if not train:
     return model.apply(_variables(params, batch_stats), source, target, train=False,
                        calls=calls, method=method), batch_stats
@@ -96,18 +121,18 @@ def _apply_flow_net(model: EndoFASt3r, params: Params, batch_stats: Params, meth
   return out, {**batch_stats, **updated['batch_stats']}
 
 
-def _register(sources: jnp.ndarray, flows_high: jnp.ndarray, loss_cfg) -> jnp.ndarray:
+def _register(sources: jnp.ndarray, flows_high: jnp.ndarray, align_corners: bool) -> jnp.ndarray:
   """The raw sources [n, B, H, W, C] warped by full-resolution flows [S, n, B, H, W, 2] in one
   sampling call, [S, n, B, H, W, C]."""
   num_scales = flows_high.shape[0]
   stacked = jnp.broadcast_to(sources, (num_scales,) + sources.shape)
   return geometry.warp_by_flow(_merge(stacked, 3), _merge(flows_high, 3),
-                               align_corners=bool(loss_cfg.flow_align_corners)).reshape(
-                                   stacked.shape)
+                               align_corners=align_corners).reshape(stacked.shape)
 
 
 def _flow_outputs(model: EndoFASt3r, params: Params, batch_stats: Params, frames, frames_aug, *,
-                  train_flow: bool, train_appearance: bool, loss_cfg) -> tuple[dict, Params]:
+                  train_flow: bool, train_appearance: bool,
+                  align_corners: bool) -> tuple[dict, Params]:
   """The flow nets' outputs for every source frame, in the reference's call order per source f
   (forward flow OF(aug_f, aug_0), reverse flow OF(aug_0, aug_f), appearance flow
   AF(registration_0, I_0) with registration_0 the raw I_f warped by the forward flow_0).
@@ -124,22 +149,22 @@ def _flow_outputs(model: EndoFASt3r, params: Params, batch_stats: Params, frames
   n, batch = sources.shape[:2]
   targets_aug = jnp.broadcast_to(target_aug, sources_aug.shape)
   flows, batch_stats = _apply_flow_net(
-      model, params, batch_stats, EndoFASt3r.flow,
+      model, 'optical_flow', params, batch_stats,
       _merge(jnp.stack([sources_aug, targets_aug], axis=1), 3),
       _merge(jnp.stack([targets_aug, sources_aug], axis=1), 3), train_flow, calls=2 * n)
   flows = [f.reshape((n, 2, batch) + f.shape[1:]) for f in flows]
   forward = [f[:, 0] for f in flows]
   registration0 = _register(sources, _upsample(_merge(forward[0]), size).reshape(
-      (1, n, batch) + size + (2,)), loss_cfg)[0]
-  transforms, batch_stats = _apply_flow_net(
-      model, params, batch_stats, EndoFASt3r.appearance, _merge(registration0),
+      (1, n, batch) + size + (2,)), align_corners)[0]
+  appearance_flows, batch_stats = _apply_flow_net(
+      model, 'appearance_flow', params, batch_stats, _merge(registration0),
       _merge(jnp.broadcast_to(target, sources.shape)), train_appearance, calls=n)
-  transforms = [t.reshape((n, batch) + t.shape[1:]) for t in transforms]
+  appearance_flows = [a.reshape((n, batch) + a.shape[1:]) for a in appearance_flows]
   return {'flow': forward, 'reverse_flow': flows[0][:, 1],
-          'appearance_flow': transforms}, batch_stats
+          'appearance_flow': appearance_flows}, batch_stats
 
 
-def correspondence(frames: jnp.ndarray, flow_outputs: dict, loss_cfg,
+def correspondence(frames: jnp.ndarray, flow_outputs: dict, options: LossOptions,
                    num_scales: int) -> dict[str, Any]:
   """Registration, occlusion mask and calibrated target of every source frame from the flow
   nets' outputs (:func:`_flow_outputs`), at the first ``num_scales`` scales:
@@ -158,9 +183,9 @@ def correspondence(frames: jnp.ndarray, flow_outputs: dict, loss_cfg,
   forward = list(flow_outputs['flow'][:num_scales])
   flow_high = jnp.stack([_upsample(_merge(f), size) for f in forward])
   registration = _register(sources, flow_high.reshape((num_scales,) + sources.shape[:-1] + (2,)),
-                           loss_cfg)
+                           options.flow_align_corners)
   mask = jax.lax.stop_gradient(geometry.occlusion_mask(
-      _upsample(_merge(flow_outputs['reverse_flow']), size), loss_cfg.occlusion_threshold))
+      _upsample(_merge(flow_outputs['reverse_flow']), size), options.occlusion_threshold))
   mask = mask.reshape((n, batch) + mask.shape[1:])
   transform_high = jnp.stack([_upsample(_merge(t), size)
                               for t in flow_outputs['appearance_flow'][:num_scales]])
@@ -170,20 +195,17 @@ def correspondence(frames: jnp.ndarray, flow_outputs: dict, loss_cfg,
           'transform_high': transform_high, 'refined': refined}
 
 
-def _check_scales(loss_cfg, available: int) -> int:
-  num_scales = int(loss_cfg.num_scales)
+def _check_scales(num_scales: int, available: int) -> int:
   if not 1 <= num_scales <= available:
     raise ValueError(f'loss.num_scales = {num_scales}, but the networks give {available} scales')
   return num_scales
 
 
-def _later_sources(loss_cfg, frame_ids: Sequence[int], num_sources: int) -> np.ndarray:
+def _later_sources(pose_input_order: str, frame_ids: Sequence[int],
+                   num_sources: int) -> np.ndarray:
   """Static bool [n]: the sources whose pose is predicted target-first and then inverted."""
-  order = loss_cfg.get('pose_input_order', 'reference')
-  if order == 'reference':
+  if pose_input_order == 'reference':
     return np.zeros(num_sources, bool)
-  if order != 'temporal':
-    raise ValueError(f"loss.pose_input_order must be 'reference' or 'temporal', got {order!r}")
   if len(frame_ids) != num_sources + 1 or frame_ids[0] != 0:
     raise ValueError(f'frame_ids {tuple(frame_ids)} must be (0, sources...) for the batch\'s '
                      f'{num_sources + 1} frames')
@@ -229,18 +251,18 @@ def _ground_truth_poses(batch: dict, num_sources: int, translation_scale: float)
 
 
 def _grouped_reprojection(preds: jnp.ndarray, targets: jnp.ndarray, mask: jnp.ndarray,
-                          loss_cfg) -> jnp.ndarray:
+                          ssim_weight: float) -> jnp.ndarray:
   """reprojection_loss of every (scale, source) pair of [S, n, B, H, W, C] stacks, [S, n]."""
   num_scales, n = preds.shape[:2]
   masks = jnp.broadcast_to(mask, (num_scales,) + mask.shape)
   return losses.reprojection_losses(_merge(preds), _merge(targets), _merge(masks),
-                                    loss_cfg.ssim_weight).reshape(num_scales, n)
+                                    ssim_weight).reshape(num_scales, n)
 
 
 # ------------------------------------------------------------------------------------ phase 1
 
 def flow_phase_objective(frames: jnp.ndarray, flow_outputs: dict,
-                         loss_cfg: ml_collections.ConfigDict) -> tuple[jnp.ndarray, dict, dict]:
+                         options: LossOptions) -> tuple[jnp.ndarray, dict, dict]:
   """``compute_losses_0`` on the flow nets' outputs (:func:`_flow_outputs`): mean over scales s
   of
 
@@ -249,20 +271,20 @@ def flow_phase_objective(frames: jnp.ndarray, flow_outputs: dict,
 
   Returns (loss, metrics, small outputs).
   """
-  num_scales = _check_scales(loss_cfg, min(len(flow_outputs['flow']),
-                                           len(flow_outputs['appearance_flow'])))
-  corr = correspondence(frames, flow_outputs, loss_cfg, num_scales)
+  num_scales = _check_scales(options.num_scales, min(len(flow_outputs['flow']),
+                                                     len(flow_outputs['appearance_flow'])))
+  corr = correspondence(frames, flow_outputs, options, num_scales)
   colors = image_pyramid(frames[:, 0], num_scales)
   n = corr['mask'].shape[0]
   reprojection = _grouped_reprojection(corr['registration'],
                                        jax.lax.stop_gradient(corr['refined']), corr['mask'],
-                                       loss_cfg)
+                                       options.ssim_weight)
   metrics, total = {}, 0.0
   rep_sum, smooth_sum = 0.0, 0.0
   for s in range(num_scales):
     rep = reprojection[s].sum() / n
     smooth = sum(losses.flow_smoothness(flow, colors[s]) for flow in corr['flow'][s]) / n
-    loss_s = rep + loss_cfg.flow_smoothness_weight * smooth / 2**s
+    loss_s = rep + options.flow_smoothness_weight * smooth / 2**s
     metrics[f'loss/scale_{s}'] = loss_s
     rep_sum, smooth_sum, total = rep_sum + rep, smooth_sum + smooth, total + loss_s
   total = total / num_scales
@@ -279,16 +301,16 @@ def flow_phase_objective(frames: jnp.ndarray, flow_outputs: dict,
 
 def flow_phase_loss(params: Params, batch_stats: Params, batch: dict, rng: jax.Array, *,
                     model: EndoFASt3r,
-                    loss_cfg: ml_collections.ConfigDict) -> tuple[jnp.ndarray, dict]:
+                    options: LossOptions) -> tuple[jnp.ndarray, dict]:
   """The optical-flow step: the flow nets (optical flow in training mode, the only one
   trained; appearance flow in eval mode) and :func:`flow_phase_objective`."""
   del rng  # the flow nets have no dropout
   frames, frames_aug = _frames(batch)
-  _check_scales(loss_cfg, NUM_FLOW_SCALES)
+  _check_scales(options.num_scales, NUM_FLOW_SCALES)
   flow_outputs, new_stats = _flow_outputs(model, params, batch_stats, frames, frames_aug,
                                           train_flow=True, train_appearance=False,
-                                          loss_cfg=loss_cfg)
-  total, metrics, outputs = flow_phase_objective(frames, flow_outputs, loss_cfg)
+                                          align_corners=options.flow_align_corners)
+  total, metrics, outputs = flow_phase_objective(frames, flow_outputs, options)
   return total, {'metrics': metrics, 'batch_stats': new_stats, 'outputs': outputs}
 
 
@@ -296,7 +318,7 @@ def flow_phase_loss(params: Params, batch_stats: Params, batch: dict, rng: jax.A
 
 def main_phase_objective(frames: jnp.ndarray, K: jnp.ndarray, K_inv: jnp.ndarray,
                          disparities: Sequence[jnp.ndarray], poses: jnp.ndarray,
-                         flow_outputs: dict, loss_cfg: ml_collections.ConfigDict, *,
+                         flow_outputs: dict, options: LossOptions, *,
                          depth_range: tuple[float, float]) -> tuple[jnp.ndarray, dict, dict]:
   """``generate_images_pred`` + ``compute_losses`` on the networks' outputs: mean over scales s
   of
@@ -312,12 +334,12 @@ def main_phase_objective(frames: jnp.ndarray, K: jnp.ndarray, K_inv: jnp.ndarray
   outputs).
   """
   size = frames.shape[2:4]
-  num_scales = _check_scales(loss_cfg, min(len(disparities), len(flow_outputs['flow']),
-                                           len(flow_outputs['appearance_flow'])))
+  num_scales = _check_scales(options.num_scales, min(
+      len(disparities), len(flow_outputs['flow']), len(flow_outputs['appearance_flow'])))
   sources = _sources(frames)
   n, batch_size = sources.shape[:2]
   chex.assert_shape(poses, (n, batch_size, 4, 4))
-  corr = correspondence(frames, flow_outputs, loss_cfg, num_scales)
+  corr = correspondence(frames, flow_outputs, options, num_scales)
   colors = image_pyramid(frames[:, 0], num_scales)
   depths = jnp.stack([geometry.disp_to_depth(_upsample(disparities[s], size), *depth_range)[1]
                       for s in range(num_scales)])
@@ -327,7 +349,8 @@ def main_phase_objective(frames: jnp.ndarray, K: jnp.ndarray, K_inv: jnp.ndarray
       _merge(jnp.broadcast_to(depths[:, None], every + depths.shape[2:]), 3),
       jnp.tile(K, (num_scales * n, 1, 1)), jnp.tile(K_inv, (num_scales * n, 1, 1)),
       _merge(jnp.broadcast_to(poses, every + (4, 4)), 3)).reshape(every + sources.shape[2:])
-  reprojection = _grouped_reprojection(warped, corr['refined'], corr['mask'], loss_cfg)
+  reprojection = _grouped_reprojection(warped, corr['refined'], corr['mask'],
+                                       options.ssim_weight)
   terms = {'reprojection': 0.0, 'transform_constraint': 0.0, 'transform_smoothness': 0.0,
            'disparity_smoothness': 0.0}
   metrics, total = {}, 0.0
@@ -341,9 +364,9 @@ def main_phase_objective(frames: jnp.ndarray, K: jnp.ndarray, K_inv: jnp.ndarray
       rs += losses.transform_smoothness(corr['transform_high'][s, i], frames[:, 0],
                                         registration[s, i], mask)
     smooth = losses.disparity_smoothness(disparities[s], colors[s])
-    loss_s = (rep / n + loss_cfg.transform_constraint_weight * ax / n
-              + loss_cfg.transform_smoothness_weight * rs / n
-              + loss_cfg.disparity_smoothness_weight * smooth / 2**s)
+    loss_s = (rep / n + options.transform_constraint_weight * ax / n
+              + options.transform_smoothness_weight * rs / n
+              + options.disparity_smoothness_weight * smooth / 2**s)
     metrics[f'loss/scale_{s}'] = loss_s
     for name, value in zip(terms, (rep / n, ax / n, rs / n, smooth)):
       terms[name] = terms[name] + value
@@ -362,7 +385,7 @@ def main_phase_objective(frames: jnp.ndarray, K: jnp.ndarray, K_inv: jnp.ndarray
 
 
 def main_phase_loss(params: Params, batch_stats: Params, batch: dict, rng: jax.Array, *,
-                    model: EndoFASt3r, loss_cfg: ml_collections.ConfigDict,
+                    model: EndoFASt3r, options: LossOptions,
                     frame_ids: Sequence[int] = (0, -1, 1)) -> tuple[jnp.ndarray, dict]:
   """The depth / pose / appearance-flow step (``process_batch``): the networks (depth, pose and
   appearance flow trained, optical flow in eval mode) and :func:`main_phase_objective`.
@@ -373,10 +396,10 @@ def main_phase_loss(params: Params, batch_stats: Params, batch: dict, rng: jax.A
   one call per source; with MoRA dropout the target's encoder pass, and so its dropout mask,
   is shared by its pairs).
 
-  ``loss_cfg.pose_input_order = 'temporal'`` is Monodepth2's convention instead: the earlier
+  ``options.pose_input_order = 'temporal'`` is Monodepth2's convention instead: the earlier
   frame is always view 1, T_f = pose(f, 0) for f < 0 and pose(0, f)⁻¹ for f > 0, so that one
   forward motion has one sign (``frame_ids``: the batch's frame order, config.data.frame_ids).
-  ``loss_cfg.pose_source = 'ground_truth'`` takes T_f from ``batch['pose_gt']`` instead of the
+  ``options.pose_source = 'ground_truth'`` takes T_f from ``batch['pose_gt']`` instead of the
   network (an oracle ablation; the pose network then gets no gradient).
   """
   frames, frames_aug = _frames(batch)
@@ -386,21 +409,18 @@ def main_phase_loss(params: Params, batch_stats: Params, batch: dict, rng: jax.A
   variables = _variables(params, batch_stats)
   disps = model.apply(variables, frames_aug[:, 0], train=True, method=EndoFASt3r.disparities,
                       rngs={'dropout': depth_rng})
-  _check_scales(loss_cfg, len(disps))
+  _check_scales(options.num_scales, len(disps))
   n = frames.shape[1] - 1
-  pose_source = loss_cfg.pose_source
-  if pose_source == 'ground_truth':
-    poses = _ground_truth_poses(batch, n, loss_cfg.ground_truth_translation_scale)
-  elif pose_source == 'network':
-    poses = _network_poses(model, variables, frames_aug, pose_rng,
-                           _later_sources(loss_cfg, frame_ids, n))
+  if options.pose_source == 'ground_truth':
+    poses = _ground_truth_poses(batch, n, options.ground_truth_translation_scale)
   else:
-    raise ValueError(f"loss.pose_source must be 'network' or 'ground_truth', got {pose_source!r}")
+    poses = _network_poses(model, variables, frames_aug, pose_rng,
+                           _later_sources(options.pose_input_order, frame_ids, n))
   flow_outputs, new_stats = _flow_outputs(model, params, batch_stats, frames, frames_aug,
                                           train_flow=False, train_appearance=True,
-                                          loss_cfg=loss_cfg)
+                                          align_corners=options.flow_align_corners)
   total, metrics, outputs = main_phase_objective(
-      frames, K, K_inv, disps, poses, flow_outputs, loss_cfg,
+      frames, K, K_inv, disps, poses, flow_outputs, options,
       depth_range=(model.min_depth, model.max_depth))
   return total, {'metrics': metrics, 'batch_stats': new_stats, 'outputs': outputs}
 

@@ -5,7 +5,6 @@ import math
 
 import jax
 import jax.numpy as jnp
-import ml_collections
 import numpy as np
 import pytest
 import torch
@@ -268,23 +267,23 @@ def test_bfloat16_compute_keeps_float32_params():
 
 def test_block_specs_ranks_and_rules():
   cfg = default.adapter_config('domora', default.DEPTH_RANKS)
-  specs = A.block_specs(cfg, 384, 384, num_blocks=12)
+  specs = A.block_specs(384, 384, num_blocks=12, **cfg)
   assert [s.rank for s in specs] == list(default.DEPTH_RANKS)
   assert [s.mora_rank for s in specs] == list(default.DEPTH_RANKS)  # 'same', the reference
   cfg.mora_rank_rule = 'budget'  # MoRA paper table (protocols.md §6.1)
-  budget = {s.rank: s.mora_rank for s in A.block_specs(cfg, 384, 384)}
+  budget = {s.rank: s.mora_rank for s in A.block_specs(384, 384, **cfg)}
   assert budget == {14: 104, 12: 96, 10: 88, 8: 78}
   assert A.mora_rank_for('budget', 10, 384, 384, mora_type=1) == 88
   assert A.mora_rank_for('budget', 14, 384, 384, mora_type=1) == 104
   assert A.mora_rank_for('budget', 8, 1024, 3072, mora_type=6) == 180
-  assert A.block_specs(default.adapter_config('none', (4, 4)), 8, 8) == (None, None)
-  lora = A.block_specs(default.adapter_config('vector_lora', (6, 2)), 8, 8)
+  assert A.block_specs(8, 8, **default.adapter_config('none', (4, 4))) == (None, None)
+  lora = A.block_specs(8, 8, **default.adapter_config('vector_lora', (6, 2)))
   assert [(s.kind, s.rank, s.mora_rank) for s in lora] == [('vector_lora', 6, 0),
                                                            ('vector_lora', 2, 0)]
   with pytest.raises(ValueError, match='3 entries for 12 blocks'):
-    A.block_specs(default.adapter_config('lora', (4, 4, 4)), 8, 8, num_blocks=12)
+    A.block_specs(8, 8, num_blocks=12, **default.adapter_config('lora', (4, 4, 4)))
   with pytest.raises(ValueError, match="'loha'"):
-    A.block_specs(ml_collections.ConfigDict({'kind': 'loha', 'ranks': (4,)}), 8, 8)
+    A.block_specs(8, 8, **default.adapter_config('loha', (4,)))
   with pytest.raises(ValueError, match='even'):
     A.AdapterSpec('mora', 8, 7)
 
@@ -293,7 +292,7 @@ def test_adapter_parameter_counts_match_the_reference_table():
   """endofast3r_reference.md §2.3: 2 d_out + (d_in + d_out) r + r^2 per DoMoRA Linear."""
   def adapter_count(d_in, d_out, ranks, per_block=1):
     total = 0
-    for spec in A.block_specs(default.adapter_config('domora', ranks), d_in, d_out):
+    for spec in A.block_specs(d_in, d_out, **default.adapter_config('domora', ranks)):
       shapes = jax.eval_shape(A.AdaptedDense(d_out, spec).init, jax.random.PRNGKey(0),
                               jnp.zeros((1, d_in)))['params']['adapter']
       total += per_block * sum(int(np.prod(s.shape)) for s in jax.tree_util.tree_leaves(shapes))

@@ -174,7 +174,7 @@ def _assert_identity_adapters(params, specs_by_prefix, rng):
 def _block_spec(config_adapter, width_in, width_out, prefix):
   """The AdapterSpec of block ``i`` in ``prefix`` (…blocks_{i}/…)."""
   i = int(prefix.split('blocks_')[1].split('/')[0])
-  return A.block_specs(config_adapter, width_in, width_out)[i]
+  return A.block_specs(width_in, width_out, **config_adapter)[i]
 
 
 def test_all_four_families_fill_the_full_tree(files, fresh, rng):

@@ -87,7 +87,8 @@ def _grad_fn(phase, model, loss_cfg, counter, trainable=(r'.*',)):
   def loss(params, batch_stats, batch, rng):
     counter.append(1)  # runs at trace time only
     params = step_lib.freeze(params, partition.trainable_mask(params, trainable))
-    return phase(params, batch_stats, batch, rng, model=model, loss_cfg=loss_cfg)
+    return phase(params, batch_stats, batch, rng, model=model,
+                 options=objective.LossOptions(**loss_cfg))
   return jax.jit(jax.value_and_grad(loss, has_aux=True))
 
 
@@ -212,7 +213,8 @@ def test_true_depth_and_pose_beat_a_wrong_pose():
     params['optical_flow'] = zero(params['optical_flow'])  # zero flow: registration = source
     params['appearance_flow'] = zero(params['appearance_flow'])  # tanh(0): refined = target
     _, aux = jax.jit(lambda p, s, b: objective.main_phase_loss(
-        p, s, b, jax.random.PRNGKey(0), model=model, loss_cfg=config.loss))(
+        p, s, b, jax.random.PRNGKey(0), model=model,
+        options=objective.LossOptions(**config.loss)))(
             params, variables['batch_stats'], batch)
     scores[label] = float(aux['metrics']['reprojection'])
     if label == 'true':
@@ -254,7 +256,7 @@ def test_temporal_pose_order_puts_the_earlier_frame_first_and_inverts_later_sour
   batch = _batch(rng, 2, h, w)
   _, aux = jax.jit(lambda p: objective.main_phase_loss(
       p, variables['batch_stats'], batch, jax.random.PRNGKey(0), model=model,
-      loss_cfg=config.loss, frame_ids=(0, -1, 1)))(params)
+      options=objective.LossOptions(**config.loss), frame_ids=(0, -1, 1)))(params)
   pose = lambda a, b: model.apply({'params': params}, a, b, method=EndoFASt3r.relative_pose)
   frames = batch['frames_aug']
   earlier = pose(frames[:, 1], frames[:, 0])  # frame -1 first: already target -> source
@@ -266,7 +268,7 @@ def test_temporal_pose_order_puts_the_earlier_frame_first_and_inverts_later_sour
   config.loss.pose_input_order = 'sideways'
   with pytest.raises(ValueError, match='pose_input_order'):
     objective.main_phase_loss(params, variables['batch_stats'], batch, jax.random.PRNGKey(0),
-                              model=model, loss_cfg=config.loss)
+                              model=model, options=objective.LossOptions(**config.loss))
 
 
 def test_ground_truth_pose_source_warps_with_the_batch_poses_and_leaves_the_pose_net_alone():
@@ -294,7 +296,7 @@ def test_ground_truth_pose_source_warps_with_the_batch_poses_and_leaves_the_pose
   params['appearance_flow'] = jax.tree_util.tree_map(jnp.zeros_like, params['appearance_flow'])
   loss_fn = lambda p: objective.main_phase_loss(
       p, variables['batch_stats'], batch, jax.random.PRNGKey(0), model=model,
-      loss_cfg=config.loss)
+      options=objective.LossOptions(**config.loss))
   (_, aux), grads = jax.jit(jax.value_and_grad(loss_fn, has_aux=True))(params)
   np.testing.assert_allclose(np.asarray(aux['outputs']['poses'])[0], np.stack([T, T]),
                              atol=1e-6)
@@ -347,7 +349,7 @@ def test_frames_encoded_once_give_the_pair_api_step(rng, monkeypatch, order):
   config.loss.pose_input_order = order
   adapter = default.adapter_config('domora', (4, 4))
   adapter.mora_dropout = 0.0
-  specs = adapters.block_specs(adapter, 64, 3 * 64)
+  specs = adapters.block_specs(64, 3 * 64, **adapter)
   pose = Reloc3r(enc_width=64, enc_depth=2, enc_heads=4, dec_width=64, dec_depth=2,
                  dec_heads=4, head_width=32, head_output_scale=0.05,
                  enc_adapters=specs, dec_adapters=specs)
@@ -362,7 +364,7 @@ def test_frames_encoded_once_give_the_pair_api_step(rng, monkeypatch, order):
   def step():
     fn = lambda p: objective.main_phase_loss(p, variables['batch_stats'], batch,
                                              jax.random.PRNGKey(3), model=model,
-                                             loss_cfg=config.loss)
+                                             options=objective.LossOptions(**config.loss))
     return jax.jit(jax.value_and_grad(fn, has_aux=True))(params)
 
   (loss, aux), grads = step()
@@ -526,7 +528,8 @@ def test_flow_phase_matches_the_released_trainer(released):
   assert bool(jnp.any((count > 0.5) & (count <= 0.95)))  # the threshold matters here
   config = _ref_config()
   flow_outputs = {k: outputs[k] for k in ('flow', 'reverse_flow', 'appearance_flow')}
-  values, grads = _ours(lambda f, o: objective.flow_phase_objective(f, o, config.loss), frames,
+  values, grads = _ours(lambda f, o: objective.flow_phase_objective(
+      f, o, objective.LossOptions(**config.loss)), frames,
                          flow_outputs)
   inputs, nets = _released_inputs(torch, frames, outputs)
   reference = released.ReleasedObjective(REF_H, REF_W,
@@ -559,7 +562,7 @@ def test_main_phase_matches_the_released_trainer(released):
     flow_outputs = {k: o[k] for k in ('flow', 'reverse_flow', 'appearance_flow')}
     return objective.main_phase_objective(
         f, K.astype(f.dtype), K_inv.astype(f.dtype), o['disparities'], o['poses'],
-        flow_outputs, config.loss,
+        flow_outputs, objective.LossOptions(**config.loss),
         depth_range=(config.model.depth.min_depth, config.model.depth.max_depth))
 
   values, grads = _ours(loss_fn, frames, outputs)
@@ -615,7 +618,8 @@ def test_the_objective_and_model_input_checks_fire(rng):
   key = jax.random.PRNGKey(0)
 
   def run(phase, batch, loss_cfg=config.loss, **kwargs):
-    return phase(params, stats, batch, key, model=model, loss_cfg=loss_cfg, **kwargs)
+    return phase(params, stats, batch, key, model=model,
+                 options=objective.LossOptions(**loss_cfg), **kwargs)
 
   batch = _batch(rng, 1, h, w)
   with pytest.raises(AssertionError):  # rank 4 instead of [B, F, H, W, 3]
@@ -642,14 +646,15 @@ def test_the_objective_and_model_input_checks_fire(rng):
   disps = [jnp.full((1, h >> s, w >> s, 1), 0.1) for s in range(4)]
   with pytest.raises(AssertionError):  # one pose for two sources
     objective.main_phase_objective(frames, batch['K'], batch['K_inv'], disps,
-                                   jnp.eye(4)[None, None], outputs, config.loss,
+                                   jnp.eye(4)[None, None], outputs,
+                                   objective.LossOptions(**config.loss),
                                    depth_range=(0.1, 150.0))
 
   real = build_model(config)  # the model's own checks, before any parameter exists
   x = jnp.zeros((1, h, w, 3))
   with pytest.raises(ValueError, match='multiples of 32'):
-    real.init(key, x[:, :h - 16], x[:, :h - 16], method=EndoFASt3r.flow)
+    real.init(key, x[:, :h - 16], x[:, :h - 16], method=lambda m, s, t: m.optical_flow(s, t))
   with pytest.raises(ValueError, match=r'must both be \[B, H, W, 3\]'):
-    real.init(key, x, x[:, :h // 2], method=EndoFASt3r.appearance)
+    real.init(key, x, x[:, :h // 2], method=lambda m, s, t: m.appearance_flow(s, t))
   with pytest.raises(AssertionError):  # an RGBA frame
     real.init(key, jnp.zeros((1, h, w, 4)), method=EndoFASt3r.disparities)

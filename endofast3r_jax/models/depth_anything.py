@@ -109,8 +109,7 @@ def depth_model_from_config(depth_cfg: ml_collections.ConfigDict, dtype: jnp.dty
                             gradient_fence: bool = False) -> DepthAnythingV2:
   """The depth network described by ``config.model.depth`` (adapters on query and value)."""
   width = depth_cfg.width or VARIANTS[depth_cfg.variant].width
-  specs = tuple(adapters.block_specs(depth_cfg.adapter, width, width,
-                                     gradient_fence=gradient_fence))
+  specs = adapters.block_specs(width, width, gradient_fence=gradient_fence, **depth_cfg.adapter)
   blocks = depth_cfg.depth or VARIANTS[depth_cfg.variant].depth
   if all(s is None for s in specs):
     specs = ()

@@ -6,8 +6,8 @@
 - ``optical_flow``: AF-SfMLearner's position net (ResNet-18 pair encoder + PositionDecoder);
 - ``appearance_flow``: AF-SfMLearner's transform net (ResNet-18 pair encoder + TransformDecoder).
 
-Each network is reached through its own method, so the objective (``objective.py``) applies
-them one at a time with the train/eval mode and gradient flow the reference gives each phase.
+The objective (``objective.py``) applies the networks one at a time (``apply``'s ``method``),
+with the train/eval mode the reference gives each phase.
 """
 
 from __future__ import annotations
@@ -84,18 +84,6 @@ class EndoFASt3r(nn.Module):
     return self.relative_poses(jnp.concatenate([view1_01, view2_01], axis=0), range(batch),
                                range(batch, 2 * batch), train)
 
-  def flow(self, source: jnp.ndarray, target: jnp.ndarray, train: bool = False,
-           calls: int = 1) -> tuple[jnp.ndarray, ...]:
-    """Optical flow (dy, dx) that samples ``source`` onto ``target``, 4 scales; the batch
-    may stack ``calls`` independent calls (their own BatchNorm statistics)."""
-    return self.optical_flow(source, target, train=train, calls=calls)
-
-  def appearance(self, registration: jnp.ndarray, target: jnp.ndarray, train: bool = False,
-                 calls: int = 1) -> tuple[jnp.ndarray, ...]:
-    """Additive appearance flow (tanh) from (registered source, target), 4 scales; ``calls``
-    as in :meth:`flow`."""
-    return self.appearance_flow(registration, target, train=train, calls=calls)
-
   def __call__(self, frames: jnp.ndarray, train: bool = False) -> dict[str, Any]:
     """All four networks on frames [B, F, H, W, 3] (frame 0 the target, 1 a source): used to
     initialise the variables and as a smoke test."""
@@ -103,8 +91,8 @@ class EndoFASt3r(nn.Module):
     return {
         'disp': self.disparities(target, train),
         'pose': self.relative_pose(source, target, train),
-        'flow': self.flow(source, target, train),
-        'transform': self.appearance(source, target, train),
+        'optical_flow': self.optical_flow(source, target, train=train),
+        'appearance_flow': self.appearance_flow(source, target, train=train),
     }
 
 

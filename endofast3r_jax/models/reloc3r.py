@@ -279,12 +279,12 @@ def pose_model_from_config(pose_cfg: Any, dtype: jnp.dtype = jnp.float32,
       dec_width=dec_width, dec_depth=pose_cfg.dec_depth, dec_heads=pose_cfg.dec_heads,
       mlp_ratio=pose_cfg.mlp_ratio, head=pose_cfg.head, head_width=pose_cfg.head_width,
       head_output_scale=float(pose_cfg.head_output_scale),
-      enc_adapters=adapters.block_specs(pose_cfg.adapter_encoder, enc_width, 3 * enc_width,
-                                        num_blocks=pose_cfg.enc_depth,
-                                        gradient_fence=gradient_fence),
-      dec_adapters=adapters.block_specs(pose_cfg.adapter_decoder, dec_width, 3 * dec_width,
-                                        num_blocks=pose_cfg.dec_depth,
-                                        gradient_fence=gradient_fence),
+      enc_adapters=adapters.block_specs(enc_width, 3 * enc_width, num_blocks=pose_cfg.enc_depth,
+                                        gradient_fence=gradient_fence,
+                                        **pose_cfg.adapter_encoder),
+      dec_adapters=adapters.block_specs(dec_width, 3 * dec_width, num_blocks=pose_cfg.dec_depth,
+                                        gradient_fence=gradient_fence,
+                                        **pose_cfg.adapter_decoder),
       remat=remat, dtype=dtype)
 
 

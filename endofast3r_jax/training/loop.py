@@ -79,6 +79,7 @@ def endofast3r_task(config: ml_collections.ConfigDict) -> Task:
   from endofast3r_jax.models import endofast3r
   # pylint: enable=g-import-not-at-top
   model = endofast3r.build_model(config)
+  loss_options = objective.LossOptions(**config.loss)
   steps_per_epoch = config.optim.steps_per_epoch or pipeline.steps_per_epoch(config)
 
   def train_batches(start_step, process_index, process_count):
@@ -92,8 +93,8 @@ def endofast3r_task(config: ml_collections.ConfigDict) -> Task:
       init_variables=lambda rng: endofast3r.init_variables(model, rng, config),
       load_pretrained=lambda variables: endofast3r.load_pretrained(variables, config.model,
                                                                  config.init_from),
-      flow_loss=functools.partial(objective.flow_phase_loss, model=model, loss_cfg=config.loss),
-      main_loss=functools.partial(objective.main_phase_loss, model=model, loss_cfg=config.loss,
+      flow_loss=functools.partial(objective.flow_phase_loss, model=model, options=loss_options),
+      main_loss=functools.partial(objective.main_phase_loss, model=model, options=loss_options,
                                   frame_ids=tuple(config.data.frame_ids)),
       predict_depth=functools.partial(objective.predict_depth, model=model),
       train_batches=train_batches,

@@ -10,8 +10,7 @@ atomically, so a run killed mid-save leaves the previous checkpoints intact):
 - ``config``: the run's config (JSON).
 
 The params are stored once, in ``params``; a full restore reads both items. Kept: the latest
-``checkpoint.keep`` checkpoints plus the best one by ``checkpoint.best_metric``. Orbax keeps
-the validation metrics saved with each checkpoint, and is the one record of the best step.
+``checkpoint.keep`` checkpoints plus the best one by ``checkpoint.best_metric`` (orbax's record).
 Restores take an abstract target with shardings, so they land on any device count.
 """
 

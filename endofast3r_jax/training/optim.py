@@ -59,11 +59,9 @@ def phase_optimizer(mask: Any, grad_clip_norm: float | None,
                     learning_rate: float) -> optax.GradientTransformation:
   """One phase's clipped Adam on the leaves where ``mask`` (zero update, no state elsewhere).
 
-  ``learning_rate`` is the injected hyperparameter's initial value; the train step overwrites
-  it every step. The global-norm clip sees only the trainable leaves, as torch's
-  ``clip_grad_norm_`` over the optimizer's parameters does. optax clips to
-  ``g * c / max(|g|, c)``, torch to ``g * c / (|g| + 1e-6)``: the two differ by < 1e-6
-  relative, only on clipped steps.
+  ``learning_rate``: the initial value; the step injects lr(step). The clip sees only the
+  trainable leaves, as torch's ``clip_grad_norm_`` does; it scales by ``c / max(|g|, c)``, torch
+  by ``c / (|g| + 1e-6)``: < 1e-6 relative apart, only on clipped steps.
   """
   clip = [optax.clip_by_global_norm(grad_clip_norm)] if grad_clip_norm else []
   adam = optax.chain(

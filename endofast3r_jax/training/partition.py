@@ -2,11 +2,10 @@
 
 A leaf is trainable when any pattern *fully* matches its path (``re.fullmatch``), e.g.
 ``depth/backbone/encoder/layer_3/attention/query/adapter/lora_a`` matches ``depth/.*/adapter/.*``.
-Everything else is frozen. The bool pytree of :func:`trainable_mask` is the one record of a
-phase's partition: the train step stops the gradient at its frozen leaves, and
-:func:`partition_optimizer` gives them a zero update and no optimizer state (``optax.partition``
-+ ``optax.set_to_zero``). ``optax.masked`` alone would not do: it passes the raw gradient
-through as the update of the unmasked leaves (jax_notes.md §3.1).
+Everything else is frozen: one mask (:func:`trainable_mask`) stops their gradient in the step,
+and :func:`partition_optimizer` gives them a zero update and no optimizer state
+(``optax.partition`` + ``optax.set_to_zero``). ``optax.masked`` alone would not do: it passes the
+raw gradient through as the update of the unmasked leaves (jax_notes.md §3.1).
 """
 
 from __future__ import annotations

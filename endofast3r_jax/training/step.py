@@ -35,11 +35,8 @@ StepFn = Callable[[TrainState, Mapping[str, jax.Array]],
 
 @dataclasses.dataclass(frozen=True)
 class Phase:
-  """One phase of the step: its loss, its trainable mask and the optimizer built on that mask.
-
-  ``mask`` (a bool pytree shaped like the params, ``partition.trainable_mask``) does both jobs
-  of freezing: frozen leaves get no gradient (:func:`freeze`) and ``tx`` gives them no update.
-  """
+  """One phase of the step: its loss, its trainable mask (``partition.trainable_mask``) and
+  the optimizer built on that mask; frozen leaves get neither a gradient nor an update."""
   name: str
   loss_fn: LossFn
   mask: PyTree

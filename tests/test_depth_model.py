@@ -117,5 +117,5 @@ def test_unknown_head_is_an_error(rng):
 
 
 def test_zero_shot_size_rule():
-  assert depth_anything.zero_shot_input_size(480, 640) == (518, 686)
-  assert depth_anything.zero_shot_input_size(256, 320) == (518, 644)
+  assert da.zero_shot_input_size(480, 640) == (518, 686)
+  assert da.zero_shot_input_size(256, 320) == (518, 644)

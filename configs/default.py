@@ -136,7 +136,7 @@ def get_config() -> ml_collections.ConfigDict:
       'optical_flow': (r'optical_flow/.*',),
   })
 
-  # ---------------------------------------------------------------- loss (docs/reference.md §2.3)
+  # ---------------------------------------------------------------- loss (docs/objective.md)
   c.loss = ml_collections.ConfigDict({
       'ssim_weight': 0.9,  # reprojection = 0.9 (1 - MS-SSIM) + 0.1 L1
       'transform_constraint_weight': 0.01,

@@ -1,7 +1,7 @@
 """The two self-supervised objectives of one Endo-FASt3r training step, and inference helpers.
 
 Every batch runs two phases, as the reference's end-to-end trainer does
-(``trainer_end_to_end.py``; docs/reference.md §2.2–2.4):
+(``trainer_end_to_end.py``; docs/objective.md):
 
 1. ``flow_phase_loss``: trains only the optical-flow net (BN in training mode) against the
    detached brightness-calibrated target; the appearance-flow net runs in eval mode.

@@ -4,9 +4,9 @@ The encoder/decoder blocks and RoPE2D are mini-dust3r's (byte-identical to naver
 loaded from their files directly, because ``import mini_dust3r`` pulls in beartype, gradio and
 friends. The Reloc3r wiring (shared encoder, symmetric decoder), both pose heads and the
 reference's DoMoRA wrapper of the fused ``qkv`` (``Vector_MoRA(DoRA(Linear))``) are written
-here from docs/reference.md §5, §1.1 and §1.4, independently of the JAX
-code. State-dict keys follow the Reloc3r checkpoints (docs/reference.md §5.4) and, with adapters,
-the released ``pose.pth`` (docs/reference.md §1.3).
+here from docs/pose.md and docs/adapters.md, independently of the JAX
+code. State-dict keys follow the Reloc3r checkpoints (docs/pose.md) and, with adapters,
+the released ``pose.pth`` (docs/adapters.md).
 """
 
 from __future__ import annotations

@@ -135,7 +135,7 @@ def test_mora_type1_sharing_matches_formula():
 
 
 def _torch_reference(x, weight_v, weight_m, bias, lora_a, lora_b, m, r_hat, d_out):
-  """The reference's DoRA + Vector_MoRA forward, written from docs/reference.md §1.1."""
+  """The reference's DoRA + Vector_MoRA forward, written from docs/adapters.md."""
   v = weight_v + lora_b @ lora_a
   w = weight_m / torch.linalg.norm(v, dim=1, keepdim=True) * v
   y = x @ w.T + bias
@@ -270,7 +270,7 @@ def test_block_specs_ranks_and_rules():
   specs = A.block_specs(384, 384, num_blocks=12, **cfg)
   assert [s.rank for s in specs] == list(default.DEPTH_RANKS)
   assert [s.mora_rank for s in specs] == list(default.DEPTH_RANKS)  # 'same', the reference
-  cfg.mora_rank_rule = 'budget'  # MoRA paper table (docs/reference.md §2.6)
+  cfg.mora_rank_rule = 'budget'  # MoRA paper table (docs/adapters.md)
   budget = {s.rank: s.mora_rank for s in A.block_specs(384, 384, **cfg)}
   assert budget == {14: 104, 12: 96, 10: 88, 8: 78}
   assert A.mora_rank_for('budget', 10, 384, 384, mora_type=1) == 88
@@ -289,7 +289,7 @@ def test_block_specs_ranks_and_rules():
 
 
 def test_adapter_parameter_counts_match_the_reference_table():
-  """docs/reference.md §1.2: 2 d_out + (d_in + d_out) r + r^2 per DoMoRA Linear."""
+  """docs/adapters.md: 2 d_out + (d_in + d_out) r + r^2 per DoMoRA Linear."""
   def adapter_count(d_in, d_out, ranks, per_block=1):
     total = 0
     for spec in A.block_specs(d_in, d_out, **default.adapter_config('domora', ranks)):

@@ -34,7 +34,7 @@ def test_scared_counts_match_the_paper_and_the_reference():
   config = scared.get_config()
   params = _shapes(config)
   _, stats = parameter_summary(params, config.trainable)
-  assert stats['depth_adapter'] == 205_280  # docs/reference.md §1.2
+  assert stats['depth_adapter'] == 205_280  # docs/adapters.md
   assert stats['pose_adapter'] == 1_945_828
   # Neck + head (2,728,513 in HF, minus the never-used refinenet4 unit 73,856) + adapters.
   assert stats['depth_trainable_created'] == 2_859_937

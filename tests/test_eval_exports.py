@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from endofast3r_jax.data import stereomis
 from endofast3r_jax.evaluation import exports
 from endofast3r_jax.evaluation import pose_metrics
 from endofast3r_jax.evaluation import report
@@ -49,7 +50,7 @@ def test_tum_round_trip_and_format(tmp_path, rng):
   # Scalar-last (x, y, z, w), as evo's TUM reader expects.
   np.testing.assert_allclose(np.abs(q), np.abs(Rotation.from_matrix(c2w[3, :3, :3]).as_quat()),
                              atol=1e-8)
-  stamps, back = exports.read_tum(str(path))
+  stamps, back = stereomis.read_tum(str(path))
   np.testing.assert_allclose(stamps, np.arange(len(c2w)) * 0.5)
   np.testing.assert_allclose(back, c2w, atol=1e-7)
 
@@ -58,7 +59,7 @@ def test_read_tum_names_bad_line(tmp_path):
   path = tmp_path / 'bad.txt'
   path.write_text('# c\n0 0 0 0 0 0 0 1\n1 2 3\n')
   with pytest.raises(ValueError, match='bad.txt:3'):
-    exports.read_tum(str(path))
+    stereomis.read_tum(str(path))
 
 
 def test_ply_points_in_world_frame(tmp_path):

@@ -97,7 +97,7 @@ def _random_relative_poses(rng, n):
 
 
 def _reference_snippet_metrics(pred, gt, track_length=5):
-  """SfMLearner's snippet ATE / RE written as plain loops (docs/reference.md §3.2)."""
+  """SfMLearner's snippet ATE / RE written as plain loops (docs/evaluation.md)."""
   def chain(poses):
     c = np.eye(4)
     out = [c]

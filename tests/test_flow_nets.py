@@ -159,7 +159,7 @@ def test_conv1_duplicate_and_halve_from_one_image_weights(rng):
 
 
 class _TorchDecoder(nn_t.Module):
-  """Monodepth2's decoder skeleton, transcribed from docs/reference.md §2.1 (reference for the test)."""
+  """Monodepth2's decoder skeleton, transcribed from docs/objective.md (reference for the test)."""
 
   def __init__(self, kind: str):
     super().__init__()

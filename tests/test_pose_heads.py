@@ -43,7 +43,7 @@ def test_head_matches_torch(kind, rng):
 
 
 def test_head_param_count_and_fresh_init():
-  """9,196,556 parameters for the 9-D head (docs/reference.md §5.1); reloc3rx uses torch's init."""
+  """9,196,556 parameters for the 9-D head (docs/pose.md); reloc3rx uses torch's init."""
   tokens = jnp.zeros((1, 20, 768))
   shapes = jax.eval_shape(lambda k: PoseHead('reloc3r').init(k, tokens, GRID),
                           jax.random.PRNGKey(0))

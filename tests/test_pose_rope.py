@@ -1,4 +1,4 @@
-"""RoPE2D: the formula of docs/reference.md §5.2, croco's PyTorch RoPE2D and patch positions."""
+"""RoPE2D: the formula of docs/pose.md, croco's PyTorch RoPE2D and patch positions."""
 
 import numpy as np
 import torch

@@ -14,8 +14,8 @@ import optax
 import pytest
 
 from configs import demo
+from endofast3r_jax.data import stereomis
 from endofast3r_jax.data import synthetic
-from endofast3r_jax.evaluation import exports
 from endofast3r_jax.models import endofast3r
 from endofast3r_jax.training import checkpoint
 from endofast3r_jax.training import state
@@ -77,7 +77,7 @@ def test_eval_on_demo_checkpoint_prints_table(demo_run, tmp_path):
   assert (tmp_path / 'eval_results.md').read_text().startswith('| Dataset | Method |')
   exported = tmp_path / 'eval_exports'
   assert cv2.imread(str(exported / 'trajectories' / 'synthetic_sq1.png')) is not None
-  stamps, c2w = exports.read_tum(str(exported / 'trajectories' / 'synthetic_sq1_pred.tum'))
+  stamps, c2w = stereomis.read_tum(str(exported / 'trajectories' / 'synthetic_sq1_pred.tum'))
   assert c2w.shape == (8, 4, 4)
 
 
@@ -106,7 +106,7 @@ def test_predict_with_merged_adapters_writes_all_outputs(demo_run, tmp_path):
     assert depth.shape == (128, 160) and np.isfinite(depth).all() and (depth > 0).all()
     png = cv2.imread(str(tmp_path / 'depth' / f'{i:06d}.png'))
     assert png.shape == (128, 160, 3)
-  _, c2w = exports.read_tum(str(tmp_path / 'trajectory.tum'))
+  _, c2w = stereomis.read_tum(str(tmp_path / 'trajectory.tum'))
   assert c2w.shape == (5, 4, 4)
   np.testing.assert_allclose(c2w[0], np.eye(4), atol=1e-7)
   assert cv2.imread(str(tmp_path / 'trajectory.png')) is not None

@@ -4,9 +4,9 @@ against a PyTorch transcription of the reference's depth and pose wrappers.
 Depth: HF transformers' DA V2 modules with the reference's ``Vector_MoRA(DoRA(Linear))`` on query
 and value, under ``model_depth.`` (``Endo_FASt3r_depth``). Pose: mini-dust3r's CroCo blocks
 wired as Reloc3r (tests/pose_torch_reference.py) with the same wrappers on every self-attention
-``qkv`` and the axis-angle head. DoRA and MoRA are written here from docs/reference.md
-§1.1, and every adapter tensor is random and non-zero. Both are saved with ``torch.save`` in
-the released naming (§1.3; the transformers 4.x hub names ``attention.attention.query``).
+``qkv`` and the axis-angle head. DoRA and MoRA are written here from docs/adapters.md, and
+every adapter tensor is random and non-zero. Both are saved with ``torch.save`` in the released
+naming (docs/adapters.md; the transformers 4.x hub names ``attention.attention.query``).
 The default suite runs 4 DINOv2 blocks and 2 + 2 Reloc3r blocks at the real widths; the slow
 test runs the full-size model of configs/scared.py.
 """

@@ -1,4 +1,4 @@
-"""Training augmentation, as the reference's ``mono_dataset.py`` (docs/reference.md §3.6).
+"""Training augmentation, as the reference's ``mono_dataset.py`` (docs/data.md).
 
 - Horizontal flip with probability ``flip_prob``, of all frames of a sample together. It flips
   the raw frames the losses use as well as the augmented ones; K is unchanged (the reference

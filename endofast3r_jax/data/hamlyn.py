@@ -1,4 +1,4 @@
-"""Hamlyn, the rectified release of Endo-Depth-and-Motion (docs/reference.md §4.1), for zero-shot depth.
+"""Hamlyn, the rectified release of Endo-Depth-and-Motion (docs/data.md), for zero-shot depth.
 
 Layout::
 

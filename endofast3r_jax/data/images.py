@@ -1,6 +1,6 @@
 """Image and depth-map reading with checks that name the file, and the resize to network size.
 
-Resize: the reference resizes with PIL LANCZOS (docs/reference.md §3.4). Here ``cv2.INTER_AREA`` is
+Resize: the reference resizes with PIL LANCZOS (docs/data.md). Here ``cv2.INTER_AREA`` is
 used when shrinking (box-filter antialiasing, the usual OpenCV stand-in for an antialiased
 downscale; SCARED's 1280×1024 → 320×256 is an exact 4× box average) and ``cv2.INTER_CUBIC``
 when enlarging. The two differ from LANCZOS by a few grey levels on sharp edges only.

@@ -1,6 +1,6 @@
 """SCARED (EndoVis 2019) in the AF-SfMLearner layout, and its ground-truth depth export.
 
-Layout (docs/reference.md §3.3)::
+Layout (docs/data.md)::
 
   <root>/datasetN/keyframeM/image_02/data/{n:010d}.png                      left frames, 1-based
   <root>/datasetN/keyframeM/image_02/data/groundtruth/scene_points{n-1:06d}.tiff   XYZ, mm
@@ -8,7 +8,7 @@ Layout (docs/reference.md §3.3)::
 A split line ``datasetN/keyframeM n l`` is one sample: frames ``n + f`` for f in
 ``config.data.frame_ids``, each resized to the network size, and the shared intrinsics.
 
-Ground-truth export, as AF-SfMLearner's ``export_gt_depth.py`` (docs/reference.md §3.7)::
+Ground-truth export, as AF-SfMLearner's ``export_gt_depth.py`` (docs/data.md)::
 
   python -m endofast3r_jax.data.scared export-gt --data_path D --split endovis --out gt_depths.npz
 """
@@ -28,7 +28,7 @@ from endofast3r_jax.data import splits as splits_lib
 from endofast3r_jax.data.errors import DataError
 from endofast3r_jax.data.splits import SplitLine
 
-# Normalised SCARED intrinsics, shared by every sequence (docs/reference.md §3.5).
+# Normalised SCARED intrinsics, shared by every sequence (docs/data.md).
 NORMALISED_K = np.array([[0.82, 0.0, 0.5], [0.0, 1.02, 0.5], [0.0, 0.0, 1.0]])
 SIDE_FOLDERS = {'l': 'image_02', 'r': 'image_03'}
 # The scene-point tiffs stack the left view over the right one; the left is rows 0:1024.

@@ -1,7 +1,7 @@
 """Split files: one sample per line, ``<folder> <frame_index> <side>``, e.g. ``dataset3/keyframe4 390 l``.
 
 The SCARED files separate fields with tabs except on a few lines that use runs of spaces
-(docs/reference.md §3.4), so a line is split on any white space. Blank lines are ignored; any other
+(docs/data.md), so a line is split on any white space. Blank lines are ignored; any other
 line that is not exactly three fields with an integer frame index raises a ``DataError`` naming
 the file and the 1-based line number. Three files have no trailing newline, which
 ``str.splitlines`` handles.

@@ -1,7 +1,7 @@
 """StereoMIS (Hayoz et al., IJCARS 2023) for zero-shot pose: sequence P3, frames 9,780–10,980.
 
 Prepared layout (what robust-pose-estimator's ``preprocess_video_data.py`` writes, or the
-``extract`` command below; docs/reference.md §4.3)::
+``extract`` command below; docs/data.md)::
 
   <root>/P3/video_frames/{n:06d}l.png   left frames, n = 1-based video frame counter
   <root>/P3/groundtruth.txt             one TUM line per video frame: stamp tx ty tz qx qy qz qw
@@ -57,13 +57,16 @@ def quaternion_to_matrix(q: np.ndarray) -> np.ndarray:
       np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1)], -2)
 
 
-def read_groundtruth(path: str | os.PathLike[str]) -> np.ndarray:
-  """Camera-to-world poses [N, 4, 4] float64 in mm, in file order (row i = frame i + 1)."""
+def read_tum(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray]:
+  """A TUM trajectory ``stamp tx ty tz qx qy qz qw`` -> (stamps [N], camera-to-world [N, 4, 4]).
+
+  Fields may be separated by spaces, tabs or commas; ``#`` lines are comments.
+  """
   path = pathlib.Path(path)
   try:
     text = path.read_text()
   except OSError as e:
-    raise DataError(f'{path}: cannot read groundtruth: {e}') from e
+    raise DataError(f'{path}: cannot read trajectory: {e}') from e
   rows = []
   for no, line in enumerate(text.splitlines(), start=1):
     if not line.strip() or line.lstrip().startswith('#'):
@@ -82,7 +85,14 @@ def read_groundtruth(path: str | os.PathLike[str]) -> np.ndarray:
   data = np.array(rows)
   poses = np.tile(np.eye(4), (len(data), 1, 1))
   poses[:, :3, :3] = quaternion_to_matrix(data[:, 4:8])
-  poses[:, :3, 3] = data[:, 1:4] * 1000.0
+  poses[:, :3, 3] = data[:, 1:4]
+  return data[:, 0], poses
+
+
+def read_groundtruth(path: str | os.PathLike[str]) -> np.ndarray:
+  """Camera-to-world poses [N, 4, 4] float64 in mm, in file order (row i = frame i + 1)."""
+  poses = read_tum(path)[1]
+  poses[:, :3, 3] *= 1000.0
   return poses
 
 
@@ -109,7 +119,7 @@ def read_left_intrinsics(path: str | os.PathLike[str]) -> tuple[np.ndarray, tupl
 
 
 def prepared_intrinsics(k: np.ndarray, native: tuple[int, int]) -> np.ndarray:
-  """K after the resize-then-centre-crop to 640×512 (docs/reference.md §4.4), unrectified."""
+  """K after the resize-then-centre-crop to 640×512 (docs/data.md), unrectified."""
   scale = FRAME_SIZE[1] / native[1]
   k = k.copy()
   k[:2] *= scale

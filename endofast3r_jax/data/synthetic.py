@@ -34,7 +34,7 @@ Conventions: OpenCV camera axes (x right, y down, z forward); pixel (x, y) is th
 image coordinates (x, y), as the training back-projection uses integer pixel indices;
 millimetres everywhere. ``gt_poses_sq{k}.npz`` line n holds C_n⁻¹·C_{n+1}, the transform that
 maps camera-(n+1) coordinates into camera n — what the pose network returns for
-(view1 = frame n, view2 = frame n+1) (docs/reference.md §1.5, §4.3).
+(view1 = frame n, view2 = frame n+1) (docs/data.md, StereoMIS).
 
   python -m endofast3r_jax.data.synthetic --out DIR [--domain endoscope|foundation]
       [--sequences S] [--frames F] [--seed N] [--height H --width W]

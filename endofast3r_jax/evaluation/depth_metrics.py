@@ -1,4 +1,4 @@
-"""Monocular depth metrics with per-image median scaling (docs/reference.md §3.1).
+"""Monocular depth metrics with per-image median scaling (docs/evaluation.md, Protocols).
 
 This is the AF-SfMLearner / Monodepth2 ``evaluate_depth.py --eval_mono`` protocol that
 SCARED and Hamlyn numbers in this line of work use:

@@ -40,32 +40,6 @@ def write_tum(path: str, c2w: np.ndarray, timestamps: Sequence[float] | None = N
       f.write(' '.join(f'{v:.9g}' for v in values) + '\n')
 
 
-def read_tum(path: str) -> tuple[np.ndarray, np.ndarray]:
-  """Reads a TUM trajectory -> (timestamps [N], camera-to-world [N, 4, 4]).
-
-  Fields may be separated by spaces, tabs or commas; ``#`` lines are comments.
-  """
-  stamps, poses = [], []
-  with open(path, encoding='utf-8') as f:
-    for lineno, line in enumerate(f, 1):
-      line = line.strip()
-      if not line or line.startswith('#'):
-        continue
-      fields = line.replace(',', ' ').split()
-      if len(fields) != 8:
-        raise ValueError(f'{path}:{lineno}: expected 8 fields '
-                         f'"timestamp tx ty tz qx qy qz qw", got {len(fields)}: {line!r}')
-      values = [float(v) for v in fields]
-      pose = np.eye(4)
-      pose[:3, :3] = Rotation.from_quat(values[4:]).as_matrix()
-      pose[:3, 3] = values[1:4]
-      stamps.append(values[0])
-      poses.append(pose)
-  if not poses:
-    raise ValueError(f'{path}: no poses')
-  return np.asarray(stamps), np.stack(poses)
-
-
 # ---------------------------------------------------------------------------- point clouds
 def backproject(depth: np.ndarray, K: np.ndarray, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
   """[H, W] depth -> ([M, 3] camera points, [M, 2] (row, col) indices) on a ``stride`` grid."""

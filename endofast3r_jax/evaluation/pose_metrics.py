@@ -1,4 +1,4 @@
-"""Trajectory metrics on relative camera poses (docs/reference.md §3.2, §4.3).
+"""Trajectory metrics on relative camera poses (docs/evaluation.md, Protocols).
 
 The primary metric is SfMLearner's 5-frame snippet ATE used by AF-SfMLearner, DARES,
 EndoDAC and Endo-FASt3r on SCARED (and, by inference, for StereoMIS in Table 3):
@@ -68,7 +68,7 @@ def snippets(relative: np.ndarray, snippet_length: int = 5) -> tuple[np.ndarray,
 
 
 def snippet_ate(gt_xyz: np.ndarray, pred_xyz: np.ndarray, valid: np.ndarray) -> np.ndarray:
-  """Per-snippet ATE of [S, L, 3] positions, with [S, L] validity (docs/reference.md §3.2)."""
+  """Per-snippet ATE of [S, L, 3] positions, with [S, L] validity (docs/evaluation.md)."""
   w = valid[..., None].astype(np.float64)
   pred_xyz = pred_xyz + (gt_xyz[:, :1] - pred_xyz[:, :1])
   num = np.sum(gt_xyz * pred_xyz * w, axis=(1, 2))

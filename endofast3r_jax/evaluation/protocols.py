@@ -1,13 +1,13 @@
 """The paper's evaluation protocols on top of a :class:`Predictor`.
 
 * SCARED depth: the test split (551 frames) against ``config.data.gt_depths`` (key ``data``,
-  in split order), :mod:`depth_metrics` (docs/reference.md §3.1).
+  in split order), :mod:`depth_metrics` (docs/evaluation.md).
 * SCARED pose: trajectories 1 and 2 (``test_files_sequence{k}.txt``); line n predicts the pose
   of the pair (I_n, I_n+1), frame n+1 -> frame n, scored against ``gt_poses_sq{k}.npz`` with
-  the 5-frame snippet ATE / RE (docs/reference.md §3.2).
-* Hamlyn depth: the EndoDAC enumeration and crop (docs/reference.md §4.2), same metrics.
+  the 5-frame snippet ATE / RE (docs/evaluation.md).
+* Hamlyn depth: the EndoDAC enumeration and crop (docs/data.md, Hamlyn), same metrics.
 * StereoMIS pose: P3 frames 9,780-10,980, GT relative poses ``C_n^-1 C_n+1`` (mm) from the
-  kinematics, the same snippet ATE plus the Sim(3) ATE-RMSE (docs/reference.md §4.3).
+  kinematics, the same snippet ATE plus the Sim(3) ATE-RMSE (docs/data.md, StereoMIS).
 
 The datasets are read by :mod:`endofast3r_jax.data`; this module only predicts and scores.
 * Synthetic: the same depth and pose protocols on the generated test split and GT.
@@ -322,7 +322,7 @@ def hamlyn_depth(predictor: Predictor, config, *, with_baselines: bool = True,
                  export_dir: str | None = None,
                  log: Callable[[str], None] = print) -> dict[str, Any]:
   """Hamlyn zero-shot depth: EndoDAC's frames, crop and LANCZOS resize, frame-weighted mean
-  (docs/reference.md §4.2)."""
+  (docs/data.md, Hamlyn)."""
   lines = hamlyn.enumerate_frames(config.data.root)
   data = hamlyn.HamlynDataset(config.data.root, lines, (0,), config.data.height,
                               config.data.width, resize=images.resize_lanczos)

@@ -5,7 +5,7 @@ Token layout is ``[B, N, C]`` with N patches in row-major order; attention heads
 ``(y, x)`` pairs (``patch_positions``). Parameter names follow the CroCo/Reloc3r checkpoints
 (``norm1``, ``attn/qkv``, ``attn/proj``, ``cross_attn/projq``, ``mlp/fc1``, ...), so importing a
 state dict is a rename. The self-attention's fused ``qkv`` is an :class:`AdaptedDense`, the one
-projection Endo-FASt3r adapts with DoMoRA (docs/reference.md §1.2).
+projection Endo-FASt3r adapts with DoMoRA (docs/adapters.md).
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import numpy as np
 
 from endofast3r_jax.adapters import AdaptedDense, AdapterSpec
 
-LAYER_NORM_EPS = 1e-6  # every norm of Reloc3r (docs/reference.md §5.1); torch's default 1e-5 is unused
+LAYER_NORM_EPS = 1e-6  # every norm of Reloc3r (docs/pose.md); torch's default 1e-5 is unused
 ROPE_BASE = 100.0  # pos_embed='RoPE100'
 
 # The reference initialises every Linear with xavier_uniform and a zero bias.

@@ -7,7 +7,7 @@
   ``DepthAnythingForDepthEstimation(...).predicted_depth`` (ReLU output, max_depth 1).
 - ``head='endofast3r'``: a tuple of four disparities in (0, 1), index s = scale s with shape
   [B, H//2^s, W//2^s, 1]; scale s is the shared head applied to fused map 3 - s (the finest
-  fused map gives full resolution; docs/reference.md §1.6).
+  fused map gives full resolution; docs/depth.md).
 
 The caller normalises the input: Endo-FASt3r feeds raw [0, 1] RGB at 256x320, the zero-shot
 model expects :func:`preprocess_for_depth_anything`.

@@ -13,7 +13,7 @@ the original alike); it is not created here and its checkpoint keys are dropped 
 
 Heads (``DepthHead``): conv1 (3x3, features/2) -> bilinear align_corners=True resize -> conv2
 (3x3, 32) -> ReLU -> conv3 (1x1, 1) -> ReLU ('relative', DA-V2 zero-shot) or sigmoid
-('endofast3r', the disparity head of Endo-FASt3r, docs/reference.md §1.6).
+('endofast3r', the disparity head of Endo-FASt3r, docs/depth.md).
 """
 
 from __future__ import annotations

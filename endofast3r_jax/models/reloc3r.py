@@ -2,15 +2,14 @@
 
 ``Reloc3r()(view1, view2)`` takes two NHWC views in [-1, 1] of the same size (multiples of 16)
 and returns ``{'pose': T [B, 4, 4], 'tokens': (dec1_last, dec2_last)}`` where T maps view-2
-camera coordinates into view-1 camera coordinates (T_{2→1} = inv(c2w₁)·c2w₂, docs/reference.md
-§5.3).
+camera coordinates into view-1 camera coordinates (T_{2→1} = inv(c2w₁)·c2w₂, docs/pose.md).
 ``Reloc3r().pair_poses(views, first, second)`` poses the pairs (views[first[p]],
 views[second[p]]) of a set of distinct views, each encoded once, and skips the work that only
 the tokens need (view 1's last decoder layer) unless ``tokens=True``.
 Heads:
 - ``reloc3r``: the original head (9-D rotation, SVD orthogonalisation with det +1);
 - ``reloc3rx``: Endo-FASt3r's head (axis-angle and translation, both ×0.001, Rodrigues;
-  docs/reference.md §1.4). Its fresh init is PyTorch's default Linear/Conv init, as the
+  docs/pose.md). Its fresh init is PyTorch's default Linear/Conv init, as the
   reference constructs a new ``PoseHead`` after loading Reloc3r.
 
 Preprocessing: ``preprocess_for_reloc3r`` is the jit-able float version of Endo-FASt3r's
@@ -61,7 +60,7 @@ def svd_orthogonalize(m: jnp.ndarray) -> jnp.ndarray:
   """Reloc3r's 9-D → SO(3): unit-normalise the rows, R = U diag(1, 1, det(U Vᵀ)) Vᵀ.
 
   The reference runs ``torch.svd`` on the transpose (which returns V, not Vᴴ); the result
-  is the same rotation (docs/reference.md §5.3).
+  is the same rotation (docs/pose.md).
   """
   chex.assert_shape(m, (..., 3, 3))
   m = m / jnp.maximum(jnp.linalg.norm(m, axis=-1, keepdims=True), 1e-12)

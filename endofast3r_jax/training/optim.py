@@ -1,6 +1,6 @@
 """The two optimizers of the reference trainer and their StepLR schedule, in optax.
 
-Endo-FASt3r (docs/reference.md §1.7) trains with two Adams on every batch:
+Endo-FASt3r (docs/training.md) trains with two Adams on every batch:
 
 - phase ``flow`` (the reference's optimizer_0): the optical-flow ("position") networks;
 - phase ``main`` (optimizer_1): the depth, pose and appearance-flow ("transform") trainables.

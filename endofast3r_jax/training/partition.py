@@ -5,7 +5,7 @@ A leaf is trainable when any pattern *fully* matches its path (``re.fullmatch``)
 Everything else is frozen: one mask (:func:`trainable_mask`) stops their gradient in the step,
 and :func:`partition_optimizer` gives them a zero update and no optimizer state
 (``optax.partition`` + ``optax.set_to_zero``). ``optax.masked`` alone would not do: it passes the
-raw gradient through as the update of the unmasked leaves (docs/reference.md §6.2).
+raw gradient through as the update of the unmasked leaves (docs/adapters.md).
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """The two-phase train step, written for one device, and its data-parallel jit wrapper.
 
-On each batch (docs/reference.md §2.3-§2.4): first the optical-flow phase updates the
+On each batch (docs/objective.md): first the optical-flow phase updates the
 flow networks, then the main phase, with the flow networks already updated and their new
 BatchNorm statistics, updates the depth, pose and appearance-flow trainables.
 

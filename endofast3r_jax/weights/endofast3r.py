@@ -1,7 +1,7 @@
 """Import the released Endo-FASt3r model (``best_weights_2025.zip``, unpacked) without PyTorch.
 
 The folder holds one state dict per network, as the reference trainer saves them
-(docs/reference.md §1.3):
+(docs/adapters.md, Importing):
 
 - ``depth_model.pth``: ``Endo_FASt3r_depth``: HF Depth Anything V2 keys (transformers 4.x hub
   naming) under ``model_depth.``; the query and value of every DINOv2 layer are

@@ -1,6 +1,6 @@
 """Import Reloc3r checkpoints (``Reloc3r-{224,512}.pth``, HF ``model.safetensors``) without torch.
 
-Key map (docs/reference.md §5.4, 606 keys): ``enc_blocks.{i}.*`` → ``enc_blocks_{i}/*``,
+Key map (docs/pose.md, 606 keys): ``enc_blocks.{i}.*`` → ``enc_blocks_{i}/*``,
 ``dec_blocks.{i}.*`` → ``dec_blocks_{i}/*``, ``pose_head.res_conv.{j}.res_conv{k}`` →
 ``head/res_conv_{j}/res_conv{k}``, ``pose_head.more_mlps.{0,2}`` → ``head/more_mlps_{0,2}``;
 Linear weights are transposed, Conv weights go OIHW → HWIO, LayerNorm ``weight`` → ``scale``.

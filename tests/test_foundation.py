@@ -210,16 +210,16 @@ def test_fixed_output_scale_scales_only_the_last_conv_and_keeps_the_zero_shot_de
   cfg.width, cfg.depth, cfg.num_heads = 32, 2, 2
   cfg.features, cfg.out_channels, cfg.out_indices = 8, (8, 8, 16, 16), (0, 1, 1, 1)
   model = foundation.depth_network(cfg)
-  frames = rng.uniform(0.0, 1.0, (12, 56, 70, 3)).astype(np.float32)
+  frames = rng.uniform(0.0, 1.0, (10, 28, 42, 3)).astype(np.float32)
   data = [foundation.Sequence_(frames, np.ones(frames.shape[:3], np.float32), np.eye(4)[None])]
-  params = model.init(jax.random.PRNGKey(0), jnp.zeros((1, 56, 70, 3)))['params']
+  params = jax.jit(model.init)(jax.random.PRNGKey(0), jnp.zeros((1, 28, 42, 3)))['params']
   params = jax.tree_util.tree_map(lambda x: x + 0.05 * rng.normal(size=x.shape), params)
   params['head']['conv3']['bias'] = jnp.abs(params['head']['conv3']['bias']) + 0.5
 
   fixed = foundation.fix_output_scale(model, params, data, median=0.7)
   x = depth_anything.imagenet_normalize(frames[::5]).astype(np.float32)
-  before = np.asarray(foundation.predict_disparity(model, params, x))
-  after = np.asarray(foundation.predict_disparity(model, fixed, x))
+  disparity = jax.jit(lambda p: foundation.predict_disparity(model, p, x))
+  before, after = np.asarray(disparity(params)), np.asarray(disparity(fixed))
   assert np.median(before) > 0 and before.std() > 0
   np.testing.assert_allclose(np.median(after), 0.7, rtol=1e-5)
   # atol: float32 cancellation in conv3's sum where the disparity is near ReLU's zero

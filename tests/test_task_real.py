@@ -33,16 +33,6 @@ SCRIPT = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'real_task.py'
 STILL_AFTER_ONE_STEP = re.compile(r".*\['adapter'\]\['lora_a'\]")
 
 
-@pytest.fixture(scope='module')
-def env(tmp_path_factory):
-  e = dict(os.environ)
-  e.update(JAX_COMPILATION_CACHE_DIR=str(tmp_path_factory.mktemp('jax_cache')),
-           JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS='0',
-           JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES='0',
-           JAX_DISABLE_MOST_OPTIMIZATIONS='1', JAX_PLATFORMS='cpu')
-  e.pop('XLA_FLAGS', None)
-  return e
-
 
 @pytest.fixture(scope='module')
 def data_root(tmp_path_factory):
@@ -86,10 +76,10 @@ def _train_rows(workdir):
 
 
 @pytest.fixture(scope='module')
-def two_device_run(tmp_path_factory, data_root, env):
+def two_device_run(tmp_path_factory, data_root, subprocess_env):
   """(workdir, the running process) of one step on 2 simulated devices, started first."""
   workdir = tmp_path_factory.mktemp('two_devices')
-  env2 = dict(env, XLA_FLAGS='--xla_force_host_platform_device_count=2')
+  env2 = dict(subprocess_env, XLA_FLAGS='--xla_force_host_platform_device_count=2')
   run = _start(workdir, data_root, env2)
   yield workdir, run
   if run[0].poll() is None:
@@ -98,19 +88,19 @@ def two_device_run(tmp_path_factory, data_root, env):
 
 
 @pytest.fixture(scope='module')
-def two_steps(tmp_path_factory, data_root, env, two_device_run):
+def two_steps(tmp_path_factory, data_root, subprocess_env, two_device_run):
   """1 device, 2 steps from random init; then step 2 again, resumed from the step-1 checkpoint.
 
   Returns (workdir, flat params {'initial', 1, 2, 'resumed'}, the uninterrupted run's train rows
   of metrics.csv).
   """
   workdir = tmp_path_factory.mktemp('one_device')
-  _run(workdir, data_root, env, **{'optim.epochs': 2})
+  _run(workdir, data_root, subprocess_env, **{'optim.epochs': 2})
   with np.load(workdir / 'initial_params.npz') as f:
     params = {'initial': dict(f), 1: _params(workdir, 1), 2: _params(workdir, 2)}
   rows = _train_rows(workdir)
   shutil.rmtree(workdir / 'checkpoints' / '2')
-  _run(workdir, data_root, env, **{'optim.epochs': 2})
+  _run(workdir, data_root, subprocess_env, **{'optim.epochs': 2})
   params['resumed'] = _params(workdir, 2)
   return workdir, params, rows
 

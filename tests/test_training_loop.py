@@ -32,16 +32,6 @@ SCRIPT = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'training_toy.
 TRAIN_COLUMNS = ('flow/loss', 'main/loss', 'flow/l1', 'main/reprojection', 'lr')
 
 
-@pytest.fixture(scope='module')
-def env(tmp_path_factory):
-  e = dict(os.environ)
-  e.update(JAX_COMPILATION_CACHE_DIR=str(tmp_path_factory.mktemp('jax_cache')),
-           JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS='0',
-           JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES='0',
-           JAX_DISABLE_MOST_OPTIMIZATIONS='1', JAX_PLATFORMS='cpu')
-  e.pop('XLA_FLAGS', None)
-  return e
-
 
 def _args(workdir, **overrides):
   return [sys.executable, SCRIPT, str(workdir)] + [f'{k}={json.dumps(v)}'
@@ -71,10 +61,10 @@ NAN = {'nan_steps': [3]}
 
 
 @pytest.fixture(scope='module')
-def reference_proc(tmp_path_factory, env):
+def reference_proc(tmp_path_factory, subprocess_env):
   """The uninterrupted run: 2 epochs of 6 steps, 1 device, TensorBoard on."""
   workdir = tmp_path_factory.mktemp('reference')
-  return workdir, _run(workdir, env, **NAN)
+  return workdir, _run(workdir, subprocess_env, **NAN)
 
 
 @pytest.fixture(scope='module')
@@ -107,9 +97,10 @@ def test_run_writes_what_a_user_sees(reference_run):
   assert jax.tree.structure(best) == jax.tree.structure(variables)
 
 
-def test_sigkill_mid_epoch_then_resume_is_bitwise_equal(reference_run, tmp_path, env):
+def test_sigkill_mid_epoch_then_resume_is_bitwise_equal(reference_run, tmp_path,
+                                                        subprocess_env):
   workdir = tmp_path / 'killed'
-  proc = subprocess.Popen(_args(workdir, sleep_per_step=0.4, **NAN), env=env,
+  proc = subprocess.Popen(_args(workdir, sleep_per_step=0.4, **NAN), env=subprocess_env,
                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
   committed = workdir / 'checkpoints' / '4'
   deadline = time.time() + 240
@@ -120,7 +111,7 @@ def test_sigkill_mid_epoch_then_resume_is_bitwise_equal(reference_run, tmp_path,
   proc.wait()
   assert proc.returncode == -signal.SIGKILL
   assert not (workdir / 'final_params.npz').exists()
-  _run(workdir, env, **NAN)
+  _run(workdir, subprocess_env, **NAN)
   want, got = _final_params(reference_run), _final_params(workdir)
   assert want.keys() == got.keys()
   for k in want:
@@ -129,9 +120,9 @@ def test_sigkill_mid_epoch_then_resume_is_bitwise_equal(reference_run, tmp_path,
                                                        _train_rows(reference_run)]
 
 
-def test_two_devices_match_one_device_and_restore_on_one(reference_run, tmp_path, env):
+def test_two_devices_match_one_device_and_restore_on_one(reference_run, tmp_path, subprocess_env):
   workdir = tmp_path / 'two_devices'
-  env2 = dict(env, XLA_FLAGS='--xla_force_host_platform_device_count=2')
+  env2 = dict(subprocess_env, XLA_FLAGS='--xla_force_host_platform_device_count=2')
   proc = _run(workdir, env2, **NAN, **{'logging.tensorboard': False})
   assert 'data mesh: 2 devices' in proc.stderr
   one, two = _train_rows(reference_run), _train_rows(workdir)
@@ -172,8 +163,8 @@ def test_nan_is_skipped_and_training_goes_on(reference_proc):
   assert all(np.isfinite(float(r['main/loss'])) for r in rows[2:])
 
 
-def test_consecutive_nans_stop_with_a_clear_message(tmp_path, env):
-  proc = _run(tmp_path / 'diverged', env, check=False, nan_steps=[1, 2, 3, 4],
+def test_consecutive_nans_stop_with_a_clear_message(tmp_path, subprocess_env):
+  proc = _run(tmp_path / 'diverged', subprocess_env, check=False, nan_steps=[1, 2, 3, 4],
               **{'optim.epochs': 1, 'logging.tensorboard': False})
   assert proc.returncode != 0
   assert 'TrainingDivergedError' in proc.stderr

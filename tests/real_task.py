@@ -57,12 +57,7 @@ def tiny_config(data_root: str, **overrides):
   c.logging.progress_bar = False
   c.eval.batch_size = 4
   c.eval.validate_at_start = False
-  for dotted, value in overrides.items():
-    *parents, leaf = dotted.split('.')
-    node = c
-    for name in parents:
-      node = node[name]
-    node[leaf] = value
+  c.update_from_flattened_dict(overrides)  # dotted keys: 'optim.epochs'
   return c
 
 

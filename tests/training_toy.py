@@ -134,12 +134,7 @@ def toy_config(**overrides) -> ml_collections.ConfigDict:
   c.trainable.pose = ()
   c.nan_steps = ()  # toy only: steps whose batch holds a NaN
   c.sleep_per_step = 0.0  # toy only: lets a test kill the run mid-epoch
-  for dotted, value in overrides.items():
-    *parents, leaf = dotted.split('.')
-    node = c
-    for name in parents:
-      node = node[name]
-    node[leaf] = value
+  c.update_from_flattened_dict(overrides)  # dotted keys: 'optim.epochs'
   return c
 
 

@@ -93,6 +93,10 @@ def get_config() -> ml_collections.ConfigDict:
       'max_depth': 150.0,
       # none: the [0, 1] frame as is (the reference); imagenet: DA V2's own input normalisation.
       'input_normalization': 'none',
+      # True: before the first step, map the head's last conv to a·z + b so that the sigmoid
+      # head reproduces the relative head's depth up to scale on training frames, no labels
+      # (pretrained.calibrate_depth_head; docs/training.md). False: the reference's start.
+      'calibrate_head': False,
       # Overrides of the variant's sizes for the demo and tests (None = the variant's real size).
       'width': None, 'depth': None, 'num_heads': None, 'features': None,
       'out_channels': None, 'out_indices': None,
@@ -172,6 +176,10 @@ def get_config() -> ml_collections.ConfigDict:
       'grad_clip_norm': 1.0,
       'max_consecutive_skips': 20,  # stop after this many non-finite updates in a row
       'steps_per_epoch': None,  # None = len(train split) // batch_size
+      # A network's trainable leaves get a zero update for its phase's first N optimizer
+      # updates; Adam's moments still accumulate (0 = from the first step, the reference).
+      'hold_steps': ml_collections.ConfigDict(
+          {'depth': 0, 'pose': 0, 'appearance_flow': 0, 'optical_flow': 0}),
   })
 
   # ---------------------------------------------------------------- precision and memory

@@ -45,6 +45,9 @@ def get_config():
   # The mini foundation model saw only DA V2's normalised input; unlike the real DA V2 it does
   # not tolerate raw [0, 1] frames (docs/training.md, "The embedded demo").
   depth.input_normalization = 'imagenet'
+  # The sigmoid head re-reads the relative head: calibrated, it starts at the foundation model's
+  # own depth instead of a flattened copy (docs/training.md, "The embedded demo").
+  depth.calibrate_head = True
 
   pose = config.model.pose
   pose.image_height, pose.image_width = 128, 160
@@ -68,6 +71,9 @@ def get_config():
   config.optim.steps_per_epoch = 50
   config.optim.lr_step_epochs = 5
   config.optim.learning_rate = 1e-4  # the paper's; 3e-4 wrecks the pretrained neck and head
+  # The depth waits while the fresh pose head and the random flow nets find their feet: early
+  # updates against their poses and targets pull the calibrated depth away (docs/training.md).
+  config.optim.hold_steps.depth = 100
 
   config.checkpoint.every_steps = 50
   config.logging.every_steps = 10

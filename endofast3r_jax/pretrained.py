@@ -24,6 +24,7 @@ import jax
 import ml_collections
 import numpy as np
 
+from endofast3r_jax import geometry
 from endofast3r_jax import preflight
 from endofast3r_jax.models import endofast3r as model_lib
 from endofast3r_jax.models import reloc3r as reloc3r_model
@@ -131,3 +132,62 @@ def _load_pose(pose_cfg: ml_collections.ConfigDict, path: str) -> dict:
   model = reloc3r_model.pose_model_from_config(pose_cfg)
   return reloc3r_weights.reloc3r_variables_from_state_dict(model, common.read_state_dict(path),
                                                            path)
+
+
+# ---------------------------------------------------------------- sigmoid-head calibration
+
+CALIBRATION_SCALES = np.linspace(0.25, 4.0, 16)
+CALIBRATION_SHIFTS = np.linspace(-6.0, 1.0, 29)
+
+
+def _median_scaled_log_error(depth: np.ndarray, relative_depth: np.ndarray,
+                             valid: np.ndarray) -> float:
+  """Mean over images [N, ...] of the mean over ``valid`` pixels of
+  |log d − log d_rel − median(log d − log d_rel)|."""
+  residual = np.where(valid, np.log(depth) - np.log(relative_depth), np.nan)
+  residual = residual.reshape(len(residual), -1)
+  return float(np.mean(np.nanmean(np.abs(residual - np.nanmedian(residual, axis=1,
+                                                                     keepdims=True)), axis=1)))
+
+
+def fit_sigmoid_head(logits: np.ndarray, min_depth: float, max_depth: float) -> tuple[float, float]:
+  """(a, b) such that the sigmoid head's depth from a·z + b best matches, up to scale, the
+  depth 1/z that the relative head reads from the same logits z [N, H, W].
+
+  The relative head is ReLU(z) and Endo-FASt3r's sigmoid(z) on the same conv: with z ≥ 0 the
+  sigmoid spans at most a factor 2 of depth, so the adapted model would start from a flattened
+  copy of the foundation model's depth (docs/training.md, "The embedded demo"). Grid search
+  over ``CALIBRATION_SCALES`` x ``CALIBRATION_SHIFTS``; the error is the median-scaled log-depth
+  error on the pixels that the relative head does not read as far away (z > 5 % of the median).
+  """
+  logits = np.asarray(logits, np.float64)
+  valid = logits > 0.05 * np.median(logits, axis=(1, 2), keepdims=True)
+  relative_depth = 1.0 / np.maximum(logits, 1e-6)
+  best = None
+  for a in CALIBRATION_SCALES:
+    for b in CALIBRATION_SHIFTS:
+      disp = 1.0 / (1.0 + np.exp(-(a * logits + b)))
+      _, depth = geometry.disp_to_depth(disp, min_depth, max_depth)
+      error = _median_scaled_log_error(depth, relative_depth, valid)
+      if best is None or error < best[0]:
+        best = (error, float(a), float(b))
+  return best[1], best[2]
+
+
+def calibrate_depth_head(variables: dict, model: model_lib.EndoFASt3r,
+                         frames01: np.ndarray) -> dict:
+  """``variables`` with the depth head's last conv mapped to a·z + b (:func:`fit_sigmoid_head`
+  on the head's logits over ``frames01`` [N, H, W, 3]); no label is used. A positive a keeps
+  the depth order of every pixel."""
+  disparity = jax.jit(lambda v, x: model.apply(v, x, method=model.disparities)[0])
+  p = np.concatenate([np.asarray(disparity(variables, frames01[i:i + 8]))[..., 0]
+                      for i in range(0, len(frames01), 8)]).astype(np.float64)
+  p = np.clip(p, 1e-7, 1 - 1e-7)
+  a, b = fit_sigmoid_head(np.log(p) - np.log1p(-p), model.min_depth, model.max_depth)
+  log.info('model.depth.calibrate_head: the sigmoid head reads %.2f z %+.2f of its logits z '
+           '(fitted on %d training frames)', a, b, len(frames01))
+  conv3 = variables['params']['depth']['head']['conv3']
+  conv3 = {'kernel': conv3['kernel'] * a, 'bias': conv3['bias'] * a + b}
+  head = {**variables['params']['depth']['head'], 'conv3': conv3}
+  depth = {**variables['params']['depth'], 'head': head}
+  return {**variables, 'params': {**variables['params'], 'depth': depth}}

@@ -9,7 +9,7 @@ import optax
 import pytest
 
 from configs import default
-from endofast3r_jax.training import partition, summary
+from endofast3r_jax.training import optim, partition, summary
 
 PATTERNS = default.get_config().trainable
 
@@ -118,3 +118,54 @@ def test_parameter_summary_counts_table_and_json():
   assert lines[0].split() == ['module', 'total', 'trainable', 'adapter', 'trainable', '%']
   assert any(line.split()[:3] == ['enc_blocks_*', '267', '36'] for line in lines)
   assert 'refinenet4' in table
+
+
+def _numpy_adam(grads, lr, b1=0.9, b2=0.999, eps=1e-8):
+  """Adam's updates for a sequence of gradients of one leaf, written out."""
+  m, v, out = 0.0, 0.0, []
+  for t, g in enumerate(grads, start=1):
+    m = b1 * m + (1 - b1) * g
+    v = b2 * v + (1 - b2) * g * g
+    out.append(-lr * (m / (1 - b1**t)) / (np.sqrt(v / (1 - b2**t)) + eps))
+  return out
+
+
+def test_held_leaves_wait_while_their_adam_moments_accumulate():
+  """optim.hold_steps: the held network's trainable leaves get zero updates for the first
+  `steps` updates, then Adam's update from moments that saw every gradient; the others
+  train from the first update; frozen leaves stay frozen."""
+  params = _tree()
+  mask = partition.trainable_mask(params, PATTERNS)
+  hold = partition.trainable_mask(params, PATTERNS.depth)
+  tx = optim.phase_optimizer(mask, None, 1e-2, holds=((hold, 2),))
+  state = tx.init(params)
+  rng = np.random.default_rng(0)
+  grads = [jax.tree.map(lambda x: jnp.asarray(rng.normal(size=x.shape), jnp.float32), params)
+           for _ in range(4)]
+  updates = []
+  for g in grads:
+    u, state = tx.update(g, state, params)
+    updates.append(_flat(u))
+  held = [k for k, m in _flat(hold).items() if m and _flat(mask)[k]]
+  assert held and all(k.startswith('depth/') for k in held)
+  for key, trainable in _flat(mask).items():
+    expected = _numpy_adam([np.asarray(_flat(g)[key], np.float64) for g in grads], 1e-2)
+    if not trainable:
+      expected = [np.zeros_like(e) for e in expected]
+    elif key in held:
+      expected = [np.zeros_like(e) for e in expected[:2]] + expected[2:]
+    for t in range(4):
+      np.testing.assert_allclose(updates[t][key], expected[t], rtol=1e-4, atol=1e-7,
+                                 err_msg=f'{key} update {t}')
+
+
+def test_phase_holds_read_the_networks_patterns():
+  config = default.get_config()
+  assert optim.phase_holds(config) == {'flow': (), 'main': ()}
+  config.optim.hold_steps.depth = 100
+  config.optim.hold_steps.optical_flow = 5
+  assert optim.phase_holds(config) == {'flow': ((tuple(config.trainable.optical_flow), 5),),
+                                       'main': ((tuple(config.trainable.depth), 100),)}
+  config.optim.hold_steps.pose = -1
+  with pytest.raises(ValueError, match='optim.hold_steps.pose'):
+    optim.phase_holds(config)

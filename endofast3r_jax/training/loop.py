@@ -38,6 +38,8 @@ from endofast3r_jax.training import progress
 from endofast3r_jax.training import state as state_lib
 from endofast3r_jax.training import step as step_lib
 
+CALIBRATION_FRAMES = 16  # training frames that model.depth.calibrate_head fits the head on
+
 PyTree = Any
 log = logging.getLogger(__name__)
 
@@ -59,6 +61,8 @@ class Task:
     eval_batches: ``() -> iterable`` of validation batches with ``depth_gt``, or None.
     steps_per_epoch: optimisation steps per epoch.
     patterns: ``{'flow': regexes, 'main': regexes}`` of the trainable leaves of each phase.
+    holds: per phase, ``(regexes, steps)``: those leaves get a zero update for the phase's
+      first ``steps`` optimizer updates (``optim.hold_steps``).
   """
   init_variables: Callable[[jax.Array], dict[str, PyTree]]
   load_pretrained: Callable[[dict[str, PyTree]], dict[str, PyTree]]
@@ -69,6 +73,8 @@ class Task:
   eval_batches: Callable[[], Iterable[dict[str, np.ndarray]]] | None
   steps_per_epoch: int
   patterns: dict[str, tuple[str, ...]]
+  holds: dict[str, tuple[tuple[tuple[str, ...], int], ...]] = dataclasses.field(
+      default_factory=dict)
 
 
 def endofast3r_task(config: ml_collections.ConfigDict) -> Task:
@@ -90,10 +96,20 @@ def endofast3r_task(config: ml_collections.ConfigDict) -> Task:
   def eval_batches():
     return pipeline.eval_batches(config, config.data.val_split, config.eval.batch_size)
 
+  def load_pretrained(variables):
+    variables = pretrained.load_pretrained(variables, config.model, config.init_from)
+    if not config.model.depth.calibrate_head:
+      return variables
+    # The same frames on every process: the first batches of process 0's stream.
+    batches = pipeline.train_batches(config, start_step=0, process_index=0, process_count=1)
+    frames = np.concatenate([next(batches)['frames'][:, 0]
+                             for _ in range(-(-CALIBRATION_FRAMES // config.optim.batch_size))])
+    getattr(batches, 'close', lambda: None)()
+    return pretrained.calibrate_depth_head(variables, model, frames)
+
   return Task(
       init_variables=lambda rng: endofast3r.init_variables(model, rng, config),
-      load_pretrained=lambda variables: pretrained.load_pretrained(variables, config.model,
-                                                                 config.init_from),
+      load_pretrained=load_pretrained,
       flow_loss=functools.partial(objective.flow_phase_loss, model=model, options=loss_options),
       main_loss=functools.partial(objective.main_phase_loss, model=model, options=loss_options,
                                   frame_ids=tuple(config.data.frame_ids)),
@@ -102,6 +118,7 @@ def endofast3r_task(config: ml_collections.ConfigDict) -> Task:
       eval_batches=eval_batches,
       steps_per_epoch=int(steps_per_epoch),
       patterns=optim.phase_patterns(config),
+      holds=optim.phase_holds(config),
   )
 
 
@@ -124,10 +141,13 @@ def build_phases(task: Task, params: PyTree,
   Adam on that mask."""
   losses = {'flow': task.flow_loss, 'main': task.main_loss}
   masks = {name: partition.trainable_mask(params, task.patterns[name]) for name in optim.PHASES}
+  holds = {name: tuple((partition.trainable_mask(params, patterns), steps)
+                       for patterns, steps in task.holds.get(name, ()))
+           for name in optim.PHASES}
   return tuple(
       step_lib.Phase(name=name, loss_fn=losses[name], mask=masks[name],
                      tx=optim.phase_optimizer(masks[name], optim_cfg.grad_clip_norm,
-                                              optim_cfg.learning_rate))
+                                              optim_cfg.learning_rate, holds[name]))
       for name in optim.PHASES)
 
 

@@ -18,6 +18,8 @@ from __future__ import annotations
 
 from typing import Any
 
+import jax
+import jax.numpy as jnp
 import ml_collections
 import optax
 
@@ -55,16 +57,40 @@ def schedule_from_config(optim_cfg: ml_collections.ConfigDict,
                           steps_per_epoch)
 
 
-def phase_optimizer(mask: Any, grad_clip_norm: float | None,
-                    learning_rate: float) -> optax.GradientTransformation:
+def phase_holds(config: ml_collections.ConfigDict) -> dict[str, tuple[tuple[tuple[str, ...], int], ...]]:
+  """Per phase, ``(trainable regexes of a network, its optim.hold_steps)`` for every network
+  that ``config.optim.hold_steps`` holds (> 0)."""
+  phase_of = {'optical_flow': 'flow', 'depth': 'main', 'pose': 'main', 'appearance_flow': 'main'}
+  holds = {name: [] for name in PHASES}
+  for network, steps in config.optim.hold_steps.items():
+    if steps < 0:
+      raise ValueError(f'optim.hold_steps.{network} must be >= 0, got {steps}')
+    if steps:
+      holds[phase_of[network]].append((tuple(config.trainable[network]), int(steps)))
+  return {name: tuple(h) for name, h in holds.items()}
+
+
+def _hold(inner_mask: Any, steps: int) -> optax.GradientTransformation:
+  """A zero update on ``inner_mask``'s leaves for the first ``steps`` updates (Adam's moments
+  still accumulate); ``inner_mask`` has the MaskedNode layout that optax.partition hands in."""
+  return optax.masked(
+      optax.scale_by_schedule(lambda count: (count >= steps).astype(jnp.float32)), inner_mask)
+
+
+def phase_optimizer(mask: Any, grad_clip_norm: float | None, learning_rate: float,
+                    holds: tuple[tuple[Any, int], ...] = ()) -> optax.GradientTransformation:
   """One phase's clipped Adam on the leaves where ``mask`` (zero update, no state elsewhere).
 
   ``learning_rate``: the initial value; the step injects lr(step). The clip sees only the
   trainable leaves, as torch's ``clip_grad_norm_`` does; it scales by ``c / max(|g|, c)``, torch
-  by ``c / (|g| + 1e-6)``: < 1e-6 relative apart, only on clipped steps.
+  by ``c / (|g| + 1e-6)``: < 1e-6 relative apart, only on clipped steps. ``holds``:
+  ``(mask, steps)`` pairs (``optim.hold_steps``) whose trainable leaves get a zero update for
+  the phase's first ``steps`` optimizer updates.
   """
   clip = [optax.clip_by_global_norm(grad_clip_norm)] if grad_clip_norm else []
+  held = [_hold(jax.tree.map(lambda t, h: h if t else optax.MaskedNode(), mask, hold_mask),
+                steps) for hold_mask, steps in holds]
   adam = optax.chain(
       *clip, optax.scale_by_adam(b1=0.9, b2=0.999, eps=1e-8),
-      optax.inject_hyperparams(optax.scale_by_learning_rate)(learning_rate=learning_rate))
+      optax.inject_hyperparams(optax.scale_by_learning_rate)(learning_rate=learning_rate), *held)
   return partition.partition_optimizer(adam, mask)

@@ -101,10 +101,10 @@ def endofast3r_task(config: ml_collections.ConfigDict) -> Task:
     if not config.model.depth.calibrate_head:
       return variables
     # The same frames on every process: the first batches of process 0's stream.
-    batches = pipeline.train_batches(config, start_step=0, process_index=0, process_count=1)
-    frames = np.concatenate([next(batches)['frames'][:, 0]
-                             for _ in range(-(-CALIBRATION_FRAMES // config.optim.batch_size))])
-    getattr(batches, 'close', lambda: None)()
+    batches = pipeline.train_batches(
+        config, start_step=0, process_index=0, process_count=1,
+        num_steps=-(-CALIBRATION_FRAMES // config.optim.batch_size))
+    frames = np.concatenate([batch['frames'][:, 0] for batch in batches])
     return pretrained.calibrate_depth_head(variables, model, frames)
 
   return Task(

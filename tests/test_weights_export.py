@@ -20,6 +20,7 @@ SMALL_POSE = dict(enc_width=48, enc_depth=2, enc_heads=2, dec_width=32, dec_dept
 
 
 def _random_like(params, seed):
+  """Standard-normal leaves of the shapes of ``params`` (arrays or ``jax.eval_shape``'s)."""
   flat = traverse_util.flatten_dict(params, sep='/')
   rng = np.random.default_rng(seed)
   return {k: rng.standard_normal(np.shape(v)).astype(np.float32) for k, v in flat.items()}
@@ -27,7 +28,8 @@ def _random_like(params, seed):
 
 def test_depth_anything_hf_export_reads_back_exactly(tmp_path):
   model = build_depth_anything('vits', 'relative', **SMALL_DEPTH)
-  flat = _random_like(model.init(jax.random.key(0), jnp.zeros((1, 28, 28, 3)))['params'], 1)
+  flat = _random_like(jax.eval_shape(model.init, jax.random.key(0),
+                                     jnp.zeros((1, 28, 28, 3)))['params'], 1)
   state = da_weights.depth_anything_state_dict(traverse_util.unflatten_dict(flat, sep='/'))
   assert da_weights.detect_naming(state) == 'hf'
   assert 'backbone.encoder.layer.3.attention.attention.query.weight' in state
@@ -50,7 +52,7 @@ def test_depth_anything_hf_export_reads_back_exactly(tmp_path):
 def test_reloc3r_export_reads_back_exactly(tmp_path):
   model = Reloc3r(**SMALL_POSE)
   x = jnp.zeros((1, 32, 32, 3))
-  flat = _random_like(model.init(jax.random.key(0), x, x)['params'], 2)
+  flat = _random_like(jax.eval_shape(model.init, jax.random.key(0), x, x)['params'], 2)
   state = reloc3r_weights.reloc3r_state_dict(traverse_util.unflatten_dict(flat, sep='/'))
   for key in ('enc_blocks.1.attn.qkv.weight', 'dec_blocks.0.cross_attn.projq.weight',
               'pose_head.res_conv.0.res_conv1.weight', 'pose_head.more_mlps.2.bias',

@@ -76,6 +76,19 @@ def _model(base=(), real_flow: bool = False) -> EndoFASt3r:
                     appearance_flow=flow('appearance_flow'))
 
 
+def _init(model: EndoFASt3r, h: int, w: int) -> dict:
+  """``init_variables`` at h x w (the only config fields it reads)."""
+  config = default.get_config()
+  config.data.height, config.data.width = h, w
+  return init_variables(model, jax.random.PRNGKey(0), config)
+
+
+@pytest.fixture(scope='module')
+def tiny_variables() -> dict:
+  """``_model()``'s variables at 96x128, initialised (one compile) once for the module."""
+  return _init(_model(), 96, 128)
+
+
 def _batch(rng, b, h, w) -> dict:
   frames = rng.random((b, 3, h, w, 3), dtype=np.float32)
   K = np.array([[0.82 * w, 0, 0.5 * w], [0, 1.02 * h, 0.5 * h], [0, 0, 1]], np.float32)
@@ -103,12 +116,11 @@ def _changed(a, b) -> bool:
                                                    jax.tree_util.tree_leaves(b)))
 
 
-def _run_phases(rng, b, h, w, real_flow=False):
+def _run_phases(rng, b, h, w, variables, real_flow=False):
   config = default.get_config()
   config.data.height, config.data.width = h, w
   config.trainable.depth, config.trainable.pose = (r'depth/.*',), (r'pose/.*',)  # no adapters
   model = _model(real_flow=real_flow)
-  variables = init_variables(model, jax.random.PRNGKey(0), config)
   params, stats = variables['params'], variables['batch_stats']
   results = {}
   for name, phase in (('flow', objective.flow_phase_loss), ('main', objective.main_phase_loss)):
@@ -144,14 +156,16 @@ def _check_phases(stats, results):
     assert term in main_metrics
 
 
-def test_phases_compile_once_with_finite_grads_and_train_the_right_networks(rng):
-  stats, results = _run_phases(rng, 2, 96, 128)
+def test_phases_compile_once_with_finite_grads_and_train_the_right_networks(
+    rng, tiny_variables):
+  stats, results = _run_phases(rng, 2, 96, 128, tiny_variables)
   _check_phases(stats, results)
 
 
 @pytest.mark.slow
 def test_phases_at_batch_4_256x320(rng):
-  stats, results = _run_phases(rng, 4, 256, 320, real_flow=True)
+  stats, results = _run_phases(rng, 4, 256, 320, _init(_model(real_flow=True), 256, 320),
+                               real_flow=True)
   _check_phases(stats, results)
 
 
@@ -192,7 +206,22 @@ class TrueDepth(nn.Module):
     return tuple(jax.image.resize(d, (1, h // 2**s, w // 2**s, 1), 'linear') for s in range(4))
 
 
-def test_true_depth_and_pose_beat_a_wrong_pose():
+def _plane_model(depth: np.ndarray, pose: np.ndarray) -> EndoFASt3r:
+  """TrueDepth of ``depth``, TinyPose on the fixed ``pose``, and tiny flow nets."""
+  return EndoFASt3r(depth=TrueDepth(depth), pose=TinyPose(tuple(map(tuple, pose))),
+                    optical_flow=TinyFlow('optical_flow'),
+                    appearance_flow=TinyFlow('appearance_flow'))
+
+
+@pytest.fixture(scope='module')
+def plane_variables() -> dict:
+  """The variables of every ``_plane_model`` of the 96x128 plane scene, initialised once: the
+  depth map and the base pose are constants of the modules, not parameters."""
+  depth = _plane_scene(96, 128)[2]
+  return _init(_plane_model(depth, np.eye(4)), 96, 128)
+
+
+def test_true_depth_and_pose_beat_a_wrong_pose(plane_variables):
   """Main-phase photometric term with zero flow and appearance nets: the true geometry scores
   far better than the same depth with a wrong translation."""
   h, w = 96, 128
@@ -205,10 +234,8 @@ def test_true_depth_and_pose_beat_a_wrong_pose():
   scores = {}
   for label, pose in (('true', T), ('wrong', T @ np.diag([1, 1, 1, 1.0]) + np.array(
       [[0, 0, 0, 0.6], [0, 0, 0, -0.4], [0, 0, 0, 0], [0, 0, 0, 0]]))):
-    model = EndoFASt3r(depth=TrueDepth(depth), pose=TinyPose(tuple(map(tuple, pose))),
-                       optical_flow=TinyFlow('optical_flow'),
-                       appearance_flow=TinyFlow('appearance_flow'))
-    variables = init_variables(model, jax.random.PRNGKey(0), config)
+    model = _plane_model(depth, pose)
+    variables = plane_variables
     zero = lambda tree: jax.tree_util.tree_map(jnp.zeros_like, tree)
     params = dict(variables['params'])
     params['optical_flow'] = zero(params['optical_flow'])  # zero flow: registration = source
@@ -243,13 +270,14 @@ def test_demo_config_end_to_end(rng):
   assert T.shape == (2, 4, 4)
 
 
-def test_temporal_pose_order_puts_the_earlier_frame_first_and_inverts_later_sources(rng):
+def test_temporal_pose_order_puts_the_earlier_frame_first_and_inverts_later_sources(
+    rng, tiny_variables):
   config = default.get_config()
   h, w = 96, 128
   config.data.height, config.data.width = h, w
   config.loss.pose_input_order = 'temporal'
   model = _model()
-  variables = init_variables(model, jax.random.PRNGKey(0), config)
+  variables = tiny_variables
   params = dict(variables['params'])
   params['pose'] = jax.tree_util.tree_map(
       lambda x: jnp.asarray(rng.normal(size=x.shape) * 50, x.dtype), params['pose'])
@@ -271,7 +299,8 @@ def test_temporal_pose_order_puts_the_earlier_frame_first_and_inverts_later_sour
                               model=model, options=objective.LossOptions(**config.loss))
 
 
-def test_ground_truth_pose_source_warps_with_the_batch_poses_and_leaves_the_pose_net_alone():
+def test_ground_truth_pose_source_warps_with_the_batch_poses_and_leaves_the_pose_net_alone(
+    plane_variables):
   h, w = 96, 128
   target, source, depth, T, K, K_inv = _plane_scene(h, w)
   frames = np.stack([target, source, source], 0)[None].astype(np.float32)
@@ -287,10 +316,8 @@ def test_ground_truth_pose_source_warps_with_the_batch_poses_and_leaves_the_pose
   config.loss.ground_truth_translation_scale = scale
   wrong = np.eye(4)
   wrong[:3, 3] = (0.6, -0.4, 0.0)  # what the pose net alone would give
-  model = EndoFASt3r(depth=TrueDepth(depth), pose=TinyPose(tuple(map(tuple, wrong))),
-                     optical_flow=TinyFlow('optical_flow'),
-                     appearance_flow=TinyFlow('appearance_flow'))
-  variables = init_variables(model, jax.random.PRNGKey(0), config)
+  model = _plane_model(depth, wrong)
+  variables = plane_variables
   params = dict(variables['params'])
   params['optical_flow'] = jax.tree_util.tree_map(jnp.zeros_like, params['optical_flow'])
   params['appearance_flow'] = jax.tree_util.tree_map(jnp.zeros_like, params['appearance_flow'])
@@ -338,15 +365,10 @@ def _relative_errors(new, old) -> list[float]:
   return errors
 
 
-@pytest.mark.parametrize('order', ['reference', 'temporal'])
-def test_frames_encoded_once_give_the_pair_api_step(rng, monkeypatch, order):
-  """A DoMoRA Reloc3rX (random adapters, MoRA dropout off: its masks depend on the batch
-  layout) with each of the B·F frames encoded once and view 1's last decoder layer skipped:
-  the main phase's losses, metrics, outputs and gradients are those of the pair API."""
-  h, w, b = 96, 128, 2
-  config = default.get_config()
-  config.data.height, config.data.width = h, w
-  config.loss.pose_input_order = order
+@pytest.fixture(scope='module')
+def domora_model() -> tuple[EndoFASt3r, dict]:
+  """(model, variables at 96x128) of a DoMoRA Reloc3rX (MoRA dropout off: its masks depend on
+  the batch layout) and the tiny depth and flow nets, initialised once for both pose orders."""
   adapter = default.adapter_config('domora', (4, 4))
   adapter.mora_dropout = 0.0
   specs = adapters.block_specs(64, 3 * 64, **adapter)
@@ -355,7 +377,19 @@ def test_frames_encoded_once_give_the_pair_api_step(rng, monkeypatch, order):
                  enc_adapters=specs, dec_adapters=specs)
   model = EndoFASt3r(depth=TinyDepth(), pose=pose, optical_flow=TinyFlow('optical_flow'),
                      appearance_flow=TinyFlow('appearance_flow'))
-  variables = init_variables(model, jax.random.PRNGKey(0), config)
+  return model, _init(model, 96, 128)
+
+
+@pytest.mark.parametrize('order', ['reference', 'temporal'])
+def test_frames_encoded_once_give_the_pair_api_step(rng, monkeypatch, order, domora_model):
+  """A DoMoRA Reloc3rX (random adapters) with each of the B·F frames encoded once and view 1's
+  last decoder layer skipped: the main phase's losses, metrics, outputs and gradients are those
+  of the pair API."""
+  h, w, b = 96, 128, 2
+  config = default.get_config()
+  config.data.height, config.data.width = h, w
+  config.loss.pose_input_order = order
+  model, variables = domora_model
   params = dict(variables['params'])
   params['pose'] = jax.tree_util.tree_map(
       lambda x: x + jnp.asarray(rng.normal(size=x.shape) * 0.05, x.dtype), params['pose'])
@@ -608,12 +642,12 @@ def test_default_loss_constants_are_the_released_trainers(released):
   assert tuple(default.get_config().data.frame_ids) == options['frame_ids']
 
 
-def test_the_objective_and_model_input_checks_fire(rng):
+def test_the_objective_and_model_input_checks_fire(rng, tiny_variables):
   config = default.get_config()
   h, w = 96, 128
   config.data.height, config.data.width = h, w
   model = _model()
-  variables = init_variables(model, jax.random.PRNGKey(0), config)
+  variables = tiny_variables
   params, stats = variables['params'], variables['batch_stats']
   key = jax.random.PRNGKey(0)
 

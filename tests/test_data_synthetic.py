@@ -7,6 +7,7 @@ import ml_collections
 import numpy as np
 import pytest
 
+from endofast3r_jax import geometry, losses
 from endofast3r_jax.data import scared, splits, synthetic
 from endofast3r_jax.data.errors import DataError
 from endofast3r_jax.evaluation import depth_metrics
@@ -79,6 +80,33 @@ def test_frames_depth_and_pose_agree_geometrically(root):
   still = warp_error(np.eye(4))
   assert right < 1.5, right  # grey levels of 255
   assert right < 0.25 * still and right < 0.25 * inverted, (right, still, inverted)
+
+
+def test_the_gt_depth_minimises_the_objectives_photometric_term(root):
+  """The demo's photometric term (geometry.warp_by_depth + losses.reprojection_loss, no
+  appearance flow) with the GT pose is lowest at the GT depth: a constant map and the GT depth
+  scaled by 0.8 or 1.25 all score higher, on both sources."""
+  folder, n = 'dataset2/keyframe1', 3
+  k, k_inv = scared.intrinsics(256, 320)
+  load = lambda m: cv2.imread(str(scared.image_path(root, folder, m)))[..., ::-1].astype(
+      np.float32)[None] / 255.0
+  depth = synthetic.read_depth(root, splits.SplitLine(folder, n, 'l'))
+  depth = np.where(depth > 0, depth, np.median(depth[depth > 0]))[None].astype(np.float32)
+  c = np.load(synthetic.poses_path(root, folder))['cam_to_world']
+  ones = np.ones((1, 256, 320, 1), np.float32)
+
+  def score(d):
+    total = 0.0
+    for m in (n - 1, n + 1):
+      target_to_source = (np.linalg.inv(c[m - 1]) @ c[n - 1]).astype(np.float32)[None]
+      warped = geometry.warp_by_depth(load(m), d, k[None], k_inv[None], target_to_source)
+      total += float(losses.reprojection_loss(warped, load(n), ones))
+    return total / 2
+
+  right = score(depth)
+  others = {'constant': score(np.full_like(depth, np.median(depth))),
+            'x0.8': score(0.8 * depth), 'x1.25': score(1.25 * depth)}
+  assert all(right < 0.25 * v for v in others.values()), (right, others)
 
 
 def test_command_line_help(capsys):

@@ -25,16 +25,15 @@ import optax
 
 from endofast3r_jax.training import partition
 
-PHASES = ('flow', 'main')
+# The networks that each phase trains (docs/training.md), in their order in the patterns.
+PHASE_NETWORKS = {'flow': ('optical_flow',), 'main': ('depth', 'pose', 'appearance_flow')}
+PHASES = tuple(PHASE_NETWORKS)
 
 
 def phase_patterns(config: ml_collections.ConfigDict) -> dict[str, tuple[str, ...]]:
   """The trainable-parameter regexes of each phase, from ``config.trainable``."""
-  t = config.trainable
-  return {
-      'flow': tuple(t.optical_flow),
-      'main': tuple(t.depth) + tuple(t.pose) + tuple(t.appearance_flow),
-  }
+  return {phase: tuple(p for network in networks for p in config.trainable[network])
+          for phase, networks in PHASE_NETWORKS.items()}
 
 
 def step_lr_schedule(learning_rate: float, lr_step_epochs: int, lr_gamma: float,
@@ -60,14 +59,12 @@ def schedule_from_config(optim_cfg: ml_collections.ConfigDict,
 def phase_holds(config: ml_collections.ConfigDict) -> dict[str, tuple[tuple[tuple[str, ...], int], ...]]:
   """Per phase, ``(trainable regexes of a network, its optim.hold_steps)`` for every network
   that ``config.optim.hold_steps`` holds (> 0)."""
-  phase_of = {'optical_flow': 'flow', 'depth': 'main', 'pose': 'main', 'appearance_flow': 'main'}
-  holds = {name: [] for name in PHASES}
   for network, steps in config.optim.hold_steps.items():
     if steps < 0:
       raise ValueError(f'optim.hold_steps.{network} must be >= 0, got {steps}')
-    if steps:
-      holds[phase_of[network]].append((tuple(config.trainable[network]), int(steps)))
-  return {name: tuple(h) for name, h in holds.items()}
+  return {phase: tuple((tuple(config.trainable[network]), int(config.optim.hold_steps[network]))
+                       for network in networks if config.optim.hold_steps[network])
+          for phase, networks in PHASE_NETWORKS.items()}
 
 
 def _hold(inner_mask: Any, steps: int) -> optax.GradientTransformation:

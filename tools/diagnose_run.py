@@ -1,0 +1,130 @@
+r"""Where a synthetic-data run's depth and pose stand against the ground truth, per checkpoint.
+
+    python tools/diagnose_run.py --config configs/demo.py --checkpoint runs/demo \
+        [--steps 100 300] [--split val] [--every 10]
+
+For each checkpoint step, on every ``--every``-th frame of the split's sequences:
+
+- depth, per output scale s (each scale's disparity upsampled to full size, median-scaled per
+  image like the evaluation): AbsRel and the median depth in the network's units;
+- the depth map's shape: the slope of log(pred) against log(GT) over all valid pixels (1 is
+  right; below 1 is flattened), and the mean log error of the farthest fifth of the pixels;
+- pose, on the consecutive pairs starting at those frames (view 1 = the earlier frame, the
+  temporal order): the median cosine between predicted and GT translations, the median
+  rotation error and the GT rotation (degrees);
+- scale agreement: the predicted translation's ratio to the GT's against the depth's, whose
+  quotient is 1 when depth and pose describe the same scene size.
+
+docs/training.md ("What the demo does not show yet") quotes its output.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import os
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from endofast3r_jax import foundation  # pylint: disable=wrong-import-position
+from endofast3r_jax import geometry  # pylint: disable=wrong-import-position
+from endofast3r_jax.evaluation import predictors  # pylint: disable=wrong-import-position
+from endofast3r_jax.models.endofast3r import EndoFASt3r  # pylint: disable=wrong-import-position
+from endofast3r_jax.training import checkpoint as ckpt  # pylint: disable=wrong-import-position
+
+
+def load_config(path: str):
+  spec = importlib.util.spec_from_file_location('run_config', path)
+  module = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(module)
+  return module.get_config()
+
+
+def median_scaled(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
+  return pred * np.median(gt) / np.median(pred)
+
+
+def depth_rows(model, variables, config, images: np.ndarray, gts: np.ndarray) -> list[str]:
+  """Per-scale AbsRel and median depth, then scale 0's shape (log-log slope, far-fifth bias)."""
+  disps = model.apply(variables, jnp.asarray(images), train=False,
+                      method=EndoFASt3r.disparities)
+  size = images.shape[1:3]
+  rows, scale0 = [], None
+  for s, disp in enumerate(disps):
+    disp = jax.image.resize(disp, (len(images),) + size + (1,), 'bilinear')
+    depth = np.asarray(geometry.disp_to_depth(
+        disp, config.model.depth.min_depth, config.model.depth.max_depth)[1])[..., 0]
+    errors = [np.mean(np.abs(median_scaled(d[g > 0], g[g > 0]) - g[g > 0]) / g[g > 0])
+              for d, g in zip(depth, gts)]
+    rows.append(f'  depth scale {s}: AbsRel {np.mean(errors):.3f}, '
+                f'median depth {np.median(depth):.3f}')
+    scale0 = depth if s == 0 else scale0
+  log_error, log_gt = [], []
+  for d, g in zip(scale0, gts):
+    valid = g > 0
+    log_error.append(np.log(median_scaled(d[valid], g[valid]) / g[valid]))
+    log_gt.append(np.log(g[valid] / np.median(g[valid])))
+  log_error, log_gt = np.concatenate(log_error), np.concatenate(log_gt)
+  slope = np.polyfit(log_gt, log_gt + log_error, 1)[0]
+  far = log_gt >= np.quantile(log_gt, 0.8)
+  rows.append(f'  depth shape: log-log slope {slope:.3f}, mean log error of the farthest '
+              f'fifth {log_error[far].mean():+.3f}')
+  return rows
+
+
+def pose_rows(predictor, sequences, every: int, depth_ratio: float) -> list[str]:
+  """Translation cosine, rotation error and scale agreement on consecutive pairs."""
+  cosines, rotation_errors, gt_rotations, ratios = [], [], [], []
+  for seq in sequences:
+    first = np.arange(0, len(seq.frames) - 1, every)
+    pred = predictor.pose(seq.frames[first], seq.frames[first + 1])
+    gt = np.linalg.inv(seq.cam_to_world[first]) @ seq.cam_to_world[first + 1]
+    t, g = pred[:, :3, 3], gt[:, :3, 3]
+    cosines.append((t * g).sum(-1) / (np.linalg.norm(t, axis=-1) * np.linalg.norm(g, axis=-1)))
+    rotation_errors.append(foundation.rotation_error_deg(pred, gt))
+    gt_rotations.append(foundation.rotation_error_deg(np.broadcast_to(np.eye(4), gt.shape), gt))
+    ratios.append(np.linalg.norm(t, axis=-1) / np.linalg.norm(g, axis=-1))
+  cosines, ratios = np.concatenate(cosines), np.median(np.concatenate(ratios))
+  return [f'  pose: translation cosine median {np.median(cosines):.3f} (min {cosines.min():.3f}),'
+          f' rotation error {np.median(np.concatenate(rotation_errors)):.3f} deg (GT rotation '
+          f'{np.median(np.concatenate(gt_rotations)):.3f} deg)',
+          f'  scale: depth / GT {depth_ratio:.4f}, translation / GT {ratios:.4f}, '
+          f'quotient {depth_ratio / ratios:.2f} (1 = depth and pose agree)']
+
+
+def main(argv: list[str] | None = None) -> None:
+  parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+  parser.add_argument('--config', required=True, help='the run\'s config file')
+  parser.add_argument('--checkpoint', required=True, help='run workdir or its checkpoints/')
+  parser.add_argument('--steps', type=int, nargs='*', default=None,
+                      help='checkpoint steps (default: every saved step)')
+  parser.add_argument('--split', default='val', help='synthetic split role (val)')
+  parser.add_argument('--every', type=int, default=10, help='frame stride (10)')
+  args = parser.parse_args(argv)
+  config = load_config(args.config)
+  sequences = foundation.load_sequences(config.data.root, args.split, config.data.height,
+                                        config.data.width)
+  images = np.concatenate([s.frames[::args.every] for s in sequences])
+  gts = np.concatenate([s.depth[::args.every] for s in sequences])
+  directory = ckpt.checkpoint_dir(args.checkpoint)
+  steps = args.steps or sorted(int(n) for n in os.listdir(directory) if n.isdigit())
+  print(f'{args.checkpoint}: {len(images)} {args.split} frames')
+  for step in steps:
+    model, variables, built = predictors.load_trained(config, args.checkpoint, step)
+    predictor = predictors.trained(built, model, variables)
+    depth = 1.0 / predictor.depth(images)
+    depth_ratio = float(np.median([np.median(d[g > 0]) / np.median(g[g > 0])
+                                   for d, g in zip(depth, gts)]))
+    print(f'step {step}')
+    for row in (depth_rows(model, variables, built, images, gts)
+                + pose_rows(predictor, sequences, args.every, depth_ratio)):
+      print(row)
+
+
+if __name__ == '__main__':
+  main()

@@ -5,10 +5,11 @@ r"""Train-step cost at the paper's full configuration, on whatever device is pre
 
 Batch 4 of 256x320 frames (F = 3), Depth Anything V2 Small + DoMoRA, Reloc3r-512 (ViT-L
 encoder, ViT-B decoder at 400x512) + DoMoRA with the Reloc3rX head, the AF-SfMLearner flow
-nets, random weights. Reports the compile time, the median step time, the peak device memory
-(where the backend reports it; the host's peak RSS on CPU), XLA's buffer assignment (arguments,
-outputs, temporaries), the FLOPs of one step from XLA's cost analysis and the
-achieved FLOP/s against a float32 matmul peak measured in the same run. Slow on CPU: use
+nets, random weights. Reports the trace and compile times (the compile comes from JAX's
+persistent cache when ``JAX_COMPILATION_CACHE_DIR`` names a folder that holds it), the median
+step time, the peak device memory (where the backend reports it; the host's peak RSS on CPU),
+XLA's buffer assignment (arguments, outputs, temporaries), the FLOPs of one step from XLA's
+cost analysis and the achieved FLOP/s against a float32 matmul peak measured in the same run. Slow on CPU: use
 ``--steps 0`` (time the first step itself) or ``--compile-only`` (compile, FLOPs and buffer
 sizes where the step would not fit in memory). ``--lower-only`` traces the step on abstract
 inputs and prints XLA's cost analysis of the unoptimised program (no compile, no weights: about
@@ -153,7 +154,10 @@ def main() -> None:
   batch = mesh.shard_batch(synthetic_batch(config, args.batch))
 
   t = time.perf_counter()
-  compiled = step_fn.lower(state, batch).compile()
+  lowered = step_fn.lower(state, batch)
+  lower_s = time.perf_counter() - t
+  t = time.perf_counter()
+  compiled = lowered.compile()  # from JAX's persistent cache when JAX_COMPILATION_CACHE_DIR has it
   compile_s = time.perf_counter() - t
   cost = compiled.cost_analysis()
   cost = cost[0] if isinstance(cost, (list, tuple)) else cost
@@ -163,7 +167,7 @@ def main() -> None:
       'device': f'{jax.device_count()} x {jax.devices()[0].device_kind}',
       'batch': args.batch, 'backbone_dtype': config.precision.backbone_dtype,
       'remat': config.precision.remat, 'gradient_fence': config.precision.gradient_fence,
-      'compile_s': round(compile_s, 1),
+      'lower_s': round(lower_s, 1), 'compile_s': round(compile_s, 1),
       'xla_buffers_gib': buffer_sizes_gib(compiled), 'flops_per_step': flops,
   }
   print('compiled:', json.dumps(result), flush=True)

@@ -36,9 +36,12 @@ if 'xla_cpu_enable_concurrency_optimized_scheduler' not in os.environ.get('XLA_F
 
 import jax  # pylint: disable=g-import-not-at-top,wrong-import-position
 import jax.numpy as jnp  # pylint: disable=wrong-import-position
+import ml_collections  # pylint: disable=wrong-import-position
 import numpy as np  # pylint: disable=wrong-import-position
 
 from configs import scared  # pylint: disable=wrong-import-position
+from endofast3r_jax import objective  # pylint: disable=wrong-import-position
+from endofast3r_jax.models import endofast3r  # pylint: disable=wrong-import-position
 from endofast3r_jax.training import loop  # pylint: disable=wrong-import-position
 from endofast3r_jax.training import optim  # pylint: disable=wrong-import-position
 from endofast3r_jax.training import state as state_lib  # pylint: disable=wrong-import-position
@@ -94,6 +97,30 @@ def synthetic_batch(config, batch: int) -> dict[str, np.ndarray]:
   return {'frames': frames, 'frames_aug': frames, 'K': K, 'K_inv': np.linalg.inv(K)}
 
 
+def paper_config(batch: int, *, bf16: bool = False, remat: bool = False,
+                 fence: bool = False) -> ml_collections.ConfigDict:
+  """configs/scared.py at global batch ``batch`` with the precision options of the flags."""
+  config = scared.get_config()
+  config.optim.batch_size = batch
+  config.precision.backbone_dtype = 'bfloat16' if bf16 else 'float32'
+  config.precision.remat = remat
+  config.precision.gradient_fence = fence
+  return config
+
+
+def benchmark_task(config: ml_collections.ConfigDict) -> loop.Task:
+  """The model and both phase losses of ``config``, random weights, no data."""
+  model = endofast3r.build_model(config)
+  options = objective.LossOptions(**config.loss)
+  return loop.Task(
+      init_variables=lambda rng: endofast3r.init_variables(model, rng, config),
+      load_pretrained=lambda v: v,
+      flow_loss=lambda *a: objective.flow_phase_loss(*a, model=model, options=options),
+      main_loss=lambda *a: objective.main_phase_loss(*a, model=model, options=options),
+      predict_depth=None, train_batches=None, eval_batches=None, steps_per_epoch=1279,
+      patterns=optim.phase_patterns(config))
+
+
 def main() -> None:
   parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
   parser.add_argument('--steps', type=int, default=3,
@@ -113,22 +140,8 @@ def main() -> None:
   print('command:', ' '.join([os.path.basename(sys.executable)] + sys.argv))
   print('XLA_FLAGS:', os.environ['XLA_FLAGS'])
 
-  config = scared.get_config()
-  config.optim.batch_size = args.batch
-  config.precision.backbone_dtype = 'bfloat16' if args.bf16 else 'float32'
-  config.precision.remat = args.remat
-  config.precision.gradient_fence = args.fence
-  from endofast3r_jax import objective  # pylint: disable=g-import-not-at-top
-  from endofast3r_jax.models import endofast3r  # pylint: disable=g-import-not-at-top
-  model = endofast3r.build_model(config)
-  options = objective.LossOptions(**config.loss)
-  task = loop.Task(
-      init_variables=lambda rng: endofast3r.init_variables(model, rng, config),
-      load_pretrained=lambda v: v,
-      flow_loss=lambda *a: objective.flow_phase_loss(*a, model=model, options=options),
-      main_loss=lambda *a: objective.main_phase_loss(*a, model=model, options=options),
-      predict_depth=None, train_batches=None, eval_batches=None, steps_per_epoch=1279,
-      patterns=optim.phase_patterns(config))
+  config = paper_config(args.batch, bf16=args.bf16, remat=args.remat, fence=args.fence)
+  task = benchmark_task(config)
 
   mesh = step_lib.DataParallel.create()
   mesh.check_batch_size(args.batch)

@@ -27,11 +27,12 @@ from endofast3r_jax.weights import af_sfmlearner, common  # noqa: E402
 H, W = 64, 96
 
 
-def _hf_resnet18(num_channels: int, seed: int = 0):
+def _hf_resnet18(num_channels: int, seed: int = 0, width: int = ENCODER_CHANNELS[0]):
+  """ResNet-18 (``width`` is the stem's, 64 in ResNet-18; the stages double it)."""
   torch.manual_seed(seed)
-  config = transformers.ResNetConfig(num_channels=num_channels, embedding_size=64,
-                                     hidden_sizes=[64, 128, 256, 512], depths=[2, 2, 2, 2],
-                                     layer_type='basic')
+  config = transformers.ResNetConfig(num_channels=num_channels, embedding_size=width,
+                                     hidden_sizes=[width, 2 * width, 4 * width, 8 * width],
+                                     depths=[2, 2, 2, 2], layer_type='basic')
   model = transformers.ResNetModel(config)
   with torch.no_grad():  # non-trivial BN affine params and running statistics
     for module in model.modules():
@@ -161,10 +162,10 @@ def test_conv1_duplicate_and_halve_from_one_image_weights(rng):
 class _TorchDecoder(nn_t.Module):
   """Monodepth2's decoder skeleton, transcribed from docs/objective.md (reference for the test)."""
 
-  def __init__(self, kind: str):
+  def __init__(self, kind: str, enc: tuple[int, ...] = ENCODER_CHANNELS,
+               dec: tuple[int, ...] = DECODER_CHANNELS):
     super().__init__()
     self.kind = kind
-    enc, dec = ENCODER_CHANNELS, DECODER_CHANNELS
     layers = []
     for i in range(4, -1, -1):
       layers.append(nn_t.Conv2d(enc[-1] if i == 4 else dec[i + 1], dec[i], 3))

@@ -50,26 +50,29 @@ def domora(linear: nn.Linear, rank: int) -> TorchVectorMoRA:
 
 
 # ------------------------------------------------------------------ depth: Endo_FASt3r_depth
-def _hf_depth_config(layers: int) -> 'transformers.DepthAnythingConfig':
+def _hf_depth_config(layers: int, width: int = 384, heads: int = 6, features: int = 64,
+                     out_channels=(48, 96, 192, 384)) -> 'transformers.DepthAnythingConfig':
+  """DA V2 Small's sizes (the keywords) at ``layers`` DINOv2 blocks."""
   backbone = transformers.Dinov2Config(
-      hidden_size=384, num_hidden_layers=layers, num_attention_heads=6, mlp_ratio=4,
+      hidden_size=width, num_hidden_layers=layers, num_attention_heads=heads, mlp_ratio=4,
       patch_size=14, image_size=518, layerscale_value=1.0,
       out_indices=[layers * (k + 1) // 4 for k in range(4)], apply_layernorm=True,
       reshape_hidden_states=False)
   return transformers.DepthAnythingConfig(
-      backbone_config=backbone, neck_hidden_sizes=[48, 96, 192, 384], fusion_hidden_size=64,
-      head_hidden_size=32, reassemble_factors=[4, 2, 1, 0.5], depth_estimation_type='relative',
-      max_depth=1)
+      backbone_config=backbone, reassemble_hidden_size=width,
+      neck_hidden_sizes=list(out_channels), fusion_hidden_size=features, head_hidden_size=32,
+      reassemble_factors=[4, 2, 1, 0.5], depth_estimation_type='relative', max_depth=1)
 
 
 class TorchCustomisedDAM(nn.Module):
   """The reference's Customised_DAM: HF backbone (DoMoRA on query and value), neck, and the
-  multi-scale head (conv1 -> bilinear align_corners -> conv2 -> ReLU -> conv3 -> sigmoid)."""
+  multi-scale head (conv1 -> bilinear align_corners -> conv2 -> ReLU -> conv3 -> sigmoid).
+  ``sizes``: :func:`_hf_depth_config`'s keywords."""
 
-  def __init__(self, layers: int, ranks: tuple[int, ...], seed: int):
+  def __init__(self, layers: int, ranks: tuple[int, ...], seed: int, **sizes):
     super().__init__()
     torch.manual_seed(seed)
-    hf = transformers.DepthAnythingForDepthEstimation(_hf_depth_config(layers)).eval()
+    hf = transformers.DepthAnythingForDepthEstimation(_hf_depth_config(layers, **sizes)).eval()
     with torch.no_grad():
       for p in hf.parameters():
         p.add_(0.02 * torch.randn_like(p))
@@ -93,9 +96,9 @@ class TorchCustomisedDAM(nn.Module):
 
 
 class TorchEndoFASt3rDepth(nn.Module):
-  def __init__(self, layers: int, ranks: tuple[int, ...], seed: int = 0):
+  def __init__(self, layers: int, ranks: tuple[int, ...], seed: int = 0, **sizes):
     super().__init__()
-    self.model_depth = TorchCustomisedDAM(layers, ranks, seed)
+    self.model_depth = TorchCustomisedDAM(layers, ranks, seed, **sizes)
 
   def forward(self, pixels: torch.Tensor) -> list[torch.Tensor]:
     return self.model_depth(pixels)
@@ -118,8 +121,10 @@ def released_depth_state(model: TorchEndoFASt3rDepth) -> dict[str, torch.Tensor]
 
 
 # ------------------------------------------------------------------ pose: Reloc3rX
-def torch_reloc3rx(enc_depth: int, dec_depth: int, enc_ranks, dec_ranks, seed: int = 0):
-  model = TorchReloc3r('reloc3rx', enc_depth=enc_depth, dec_depth=dec_depth).eval()
+def torch_reloc3rx(enc_depth: int, dec_depth: int, enc_ranks, dec_ranks, seed: int = 0,
+                   **widths):
+  """``widths``: TorchReloc3r's (enc_width, enc_heads, dec_width, ...; Reloc3r-512's default)."""
+  model = TorchReloc3r('reloc3rx', enc_depth=enc_depth, dec_depth=dec_depth, **widths).eval()
   randomize_(model, seed)
   with torch.no_grad():  # rotations and translations of ~0.1 after the head's 0.001
     for layer in (model.pose_head.fc_t, model.pose_head.fc_rot):

@@ -1,6 +1,7 @@
 r"""The main-phase train step, Flax/JAX against PyTorch, in one process on the same CPU.
 
     python benchmarks/train_step_torch.py [--steps 3] [--threads N] [--remat] [--fence] [--tiny]
+    python benchmarks/train_step_torch.py --remat --fence   # the full size on a 24 GB machine
 
 The depth / pose / appearance-flow step (``objective.main_phase_loss``; forward, backward and
 the clipped Adam update) of configs/scared.py at batch 1: 256x320 frames (target + 2 sources),
@@ -18,12 +19,20 @@ eval-mode optical-flow calls run as one batch. It leaves out only what the JAX s
 MoRA's dropout (rate 0.01), the skip of a non-finite update, and the image pyramid of the
 target frame, which the released trainer's data loader makes and this script hands to torch.
 
-Reports the JAX compile time, the median seconds per step over ``--steps`` steps after a
-warm-up one for each side, the ratio torch / JAX (above 1: JAX is faster), both losses at the
-shared starting weights, both trainable-parameter counts, the thread counts and the peak
-resident memory. ``--tiny`` gives every network the sizes of tests/real_task.py's tiny
-config (a few blocks and channels; Reloc3r input 96x128) on 192x256 frames, the smallest that
-torchmetrics' MS-SSIM (176 px a side) and the flow nets (multiples of 32) take: for the test.
+Reports the JAX compile time and XLA's buffer sizes, the median seconds per step over
+``--steps`` steps after a warm-up one for each side (JAX first; its state is freed before the
+torch steps), the ratio torch / JAX (above 1: JAX is faster), both losses at the shared
+starting weights, both trainable-parameter counts, the thread counts and the peak resident
+memory after the JAX steps and at the end. ``--remat`` rematerialises the frozen transformer
+blocks in JAX and checkpoints the same blocks in torch (``torch.utils.checkpoint``);
+``--fence`` is JAX's ``precision.gradient_fence`` (torch's autograd finishes each block's
+adapter gradients in its backward anyway). On a 24 GB machine run the full size with both:
+with them the peak resident memory was 18.6 GiB (XLA's temporaries 8.3 GiB); without either, a
+run was stopped at 15.8 GiB resident in the JAX warm-up step, with 2.3 GB of the machine left.
+
+``--tiny`` gives every network the sizes of tests/real_task.py's tiny config (a few blocks and
+channels; Reloc3r input 96x128) on 192x256 frames, the smallest that torchmetrics' MS-SSIM
+(176 px a side) and the flow nets (multiples of 32) take: for the test.
 """
 
 from __future__ import annotations
@@ -47,6 +56,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from torch import nn  # noqa: E402
 from torch.nn import functional as F  # noqa: E402
+from torch.utils import checkpoint as torch_checkpoint  # noqa: E402
 
 from endofast3r_jax import objective  # noqa: E402
 from endofast3r_jax.models import depth_anything, dinov2, reloc3r  # noqa: E402
@@ -135,6 +145,10 @@ class TorchNetworks(nn.Module):
                                     'head_width')})
     self.optical_flow = TorchFlowNet('optical_flow', 3, config.model.flow)
     self.appearance_flow = TorchFlowNet('appearance_flow', 5, config.model.flow)
+    # precision.remat: the transformer blocks that the JAX model rematerialises, checkpointed.
+    self.remat = bool(config.precision.remat)
+    if self.remat:
+      self.depth.model_depth.backbone.activation_checkpointing_enable({'use_reentrant': False})
 
 
 def _adapter_parameters(module: nn.Module) -> list[nn.Parameter]:
@@ -175,10 +189,18 @@ def reloc3r_input(frames01: torch.Tensor, target_width: int) -> torch.Tensor:
   return 2.0 * x[:, :, top:top + crop_h, left:left + crop_w].clamp(0.0, 1.0) - 1.0
 
 
-def pair_poses(pose: TorchReloc3r, frames_aug: torch.Tensor, target_width: int) -> torch.Tensor:
+def _run_block(block: nn.Module, remat: bool, *args: torch.Tensor):
+  if remat:
+    return torch_checkpoint.checkpoint(block, *args, use_reentrant=False)
+  return block(*args)
+
+
+def pair_poses(pose: TorchReloc3r, frames_aug: torch.Tensor, target_width: int,
+               remat: bool) -> torch.Tensor:
   """T_f = pose(view1 = f, view2 = 0) [n, B, 4, 4] of frames [B, F, 3, H, W] (target first),
   as ``Reloc3r.pair_poses``: each frame encoded once, both views of a decoder layer in one
-  batch, view 1's last layer skipped (the head reads view 2)."""
+  batch, view 1's last layer skipped (the head reads view 2); ``remat`` checkpoints every
+  encoder and decoder block."""
   batch, num_frames = frames_aug.shape[:2]
   n = num_frames - 1
   views = reloc3r_input(frames_aug.transpose(0, 1).flatten(0, 1), target_width)
@@ -186,16 +208,18 @@ def pair_poses(pose: TorchReloc3r, frames_aug: torch.Tensor, target_width: int) 
   x = pose.patch_embed(views)
   positions = pose.position_getter(len(x), grid[0], grid[1], x.device)
   for block in pose.enc_blocks:
-    x = block(x, positions)
+    x = _run_block(block, remat, x, positions)
   x = pose.decoder_embed(pose.enc_norm(x))
   pairs = n * batch
   x = torch.cat([x[batch:], x[:batch].repeat(n, 1, 1)])  # [view 1 = sources; view 2 = targets]
   positions = pose.position_getter(2 * pairs, grid[0], grid[1], x.device)
   for i, block in enumerate(pose.dec_blocks):
     if i == len(pose.dec_blocks) - 1:
-      x = block(x[pairs:], x[:pairs], positions[pairs:], positions[:pairs])[0]
+      x = _run_block(block, remat, x[pairs:], x[:pairs], positions[pairs:],
+                     positions[:pairs])[0]
     else:
-      x = block(x, torch.cat([x[pairs:], x[:pairs]]), positions, positions)[0]
+      x = _run_block(block, remat, x, torch.cat([x[pairs:], x[:pairs]]), positions,
+                     positions)[0]
   return pose.pose_head(pose.dec_norm(x), grid).reshape(n, batch, 4, 4)
 
 
@@ -208,7 +232,7 @@ def torch_main_phase_loss(nets: TorchNetworks, reference: ReleasedObjective, inp
   [B, F, 3, H, W] what the networks see, target first."""
   sources = frame_ids[1:]
   outputs = {('disp', s): d for s, d in enumerate(nets.depth(frames_aug[:, 0]))}
-  poses = pair_poses(nets.pose, frames_aug, pose_width)
+  poses = pair_poses(nets.pose, frames_aug, pose_width, nets.remat)
   n, batch = len(sources), frames_aug.shape[0]
   target_aug = frames_aug[:, 0].repeat(n, 1, 1, 1)
   sources_aug = frames_aug[:, 1:].transpose(0, 1).flatten(0, 1)
@@ -294,10 +318,25 @@ def jax_variables(template: dict, nets: TorchNetworks) -> dict:
   return {'params': params, 'batch_stats': stats}
 
 
+class JaxStep:
+  """A compiled step and the state it advances; a call runs one step and returns its loss."""
+
+  def __init__(self, compiled, state: state_lib.TrainState, batch: dict[str, jax.Array]):
+    self.compiled, self.state, self.batch = compiled, state, batch
+
+  def __call__(self) -> float:
+    self.state, metrics, _ = self.compiled(self.state, self.batch)
+    return float(metrics['main/loss'])
+
+  def release(self) -> None:
+    """Frees the state and the executable."""
+    del self.compiled, self.state
+
+
 def jax_step(config: ml_collections.ConfigDict, nets: TorchNetworks,
-             batch: dict[str, np.ndarray]) -> tuple[Callable[[], float], int, float]:
-  """(one compiled JAX main-phase step -> its loss, the trainable leaf size, compile seconds):
-  the project's train step with the main phase only, its clipped Adam included."""
+             batch: dict[str, np.ndarray]) -> tuple[JaxStep, dict]:
+  """(the project's train step with the main phase only, its clipped Adam included, on the
+  torch networks' weights; {'jax_trainable_params', 'jax_compile_s', 'xla_buffers_gib'})."""
   task = train_step.benchmark_task(config)
   rng = jax.random.PRNGKey(0)
   shapes = jax.eval_shape(task.init_variables, rng)
@@ -313,15 +352,11 @@ def jax_step(config: ml_collections.ConfigDict, nets: TorchNetworks,
   compiled = mesh.jit_step(step_lib.make_train_step((main,), schedule)).lower(
       state, jax_batch).compile()
   compile_s = time.perf_counter() - start
-  box = {'state': state}
-
-  def step() -> float:
-    box['state'], metrics, _ = compiled(box['state'], jax_batch)
-    return float(metrics['main/loss'])
-
   sizes = [leaf.size for m, leaf in zip(jax.tree.leaves(main.mask),
                                         jax.tree.leaves(shapes['params'])) if m]
-  return step, sum(sizes), compile_s
+  return JaxStep(compiled, state, jax_batch), {
+      'jax_trainable_params': sum(sizes), 'jax_compile_s': round(compile_s, 1),
+      'xla_buffers_gib': train_step.buffer_sizes_gib(compiled)}
 
 
 # ------------------------------------------------------------------------------------ timing
@@ -344,7 +379,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
   parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
   parser.add_argument('--steps', type=int, default=3, help='timed steps after a warm-up (3)')
   parser.add_argument('--threads', type=int, default=None, help='torch intra-op threads')
-  parser.add_argument('--remat', action='store_true', help='JAX: rematerialise frozen blocks')
+  parser.add_argument('--remat', action='store_true',
+                      help='rematerialise (JAX) / checkpoint (torch) the frozen transformer blocks')
   parser.add_argument('--fence', action='store_true', help='JAX: precision.gradient_fence')
   parser.add_argument('--tiny', action='store_true', help='the reduced model, for the test')
   args = parser.parse_args(argv)
@@ -360,10 +396,14 @@ def main(argv: Sequence[str] | None = None) -> dict:
   batch = train_step.synthetic_batch(config, 1)
   torch.manual_seed(0)
   nets = TorchNetworks(config)
-  run_jax, jax_trainable, compile_s = jax_step(config, nets, batch)
+  run_jax, jax_figures = jax_step(config, nets, batch)
+  print('JAX step compiled:', json.dumps(jax_figures), f'peak RSS {_peak_rss_gib()} GiB',
+        flush=True)
   run_torch, trainable = torch_step(nets, config, batch)
   jax_s, jax_loss = timed(run_jax, args.steps)
+  run_jax.release()  # the torch step runs without the JAX state beside it
   rss_after_jax = _peak_rss_gib()
+  print(f'JAX step {jax_s:.3f} s; peak RSS {rss_after_jax} GiB', flush=True)
   torch_s, torch_loss = timed(run_torch, args.steps)
   # The DPT neck's first fusion layer has a residual unit that the forward pass never uses
   # (the JAX model omits it): count what the step gives a gradient.
@@ -374,12 +414,14 @@ def main(argv: Sequence[str] | None = None) -> dict:
       'remat': args.remat, 'gradient_fence': args.fence, 'steps_timed': args.steps,
       'jax': jax.__version__, 'torch': torch.__version__, 'cpu_count': os.cpu_count(),
       'torch_threads': torch.get_num_threads(), 'xla_flags': os.environ.get('XLA_FLAGS', ''),
-      'jax_compile_s': round(compile_s, 1), 'jax_step_s': round(jax_s, 3),
+      **jax_figures, 'jax_step_s': round(jax_s, 3),
       'torch_step_s': round(torch_s, 3), 'torch_over_jax': round(torch_s / jax_s, 3),
       'jax_first_loss': jax_loss, 'torch_first_loss': torch_loss,
-      'jax_trainable_params': jax_trainable, 'torch_trainable_params': torch_trainable,
+      'torch_trainable_params': torch_trainable,
       'peak_rss_gib_after_jax': rss_after_jax, 'peak_rss_gib': _peak_rss_gib(),
   }
+  print(f'torch step {torch_s:.3f} s; torch / JAX step time = {result["torch_over_jax"]} '
+        '(above 1: JAX is faster)', flush=True)
   print(json.dumps(result), flush=True)
   return result
 

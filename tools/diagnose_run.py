@@ -21,7 +21,6 @@ docs/training.md ("What the demo does not show yet") quotes its output.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import os
 import sys
 
@@ -33,48 +32,45 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from endofast3r_jax import foundation  # pylint: disable=wrong-import-position
 from endofast3r_jax import geometry  # pylint: disable=wrong-import-position
+from endofast3r_jax.evaluation import depth_metrics  # pylint: disable=wrong-import-position
 from endofast3r_jax.evaluation import predictors  # pylint: disable=wrong-import-position
 from endofast3r_jax.models.endofast3r import EndoFASt3r  # pylint: disable=wrong-import-position
 from endofast3r_jax.training import checkpoint as ckpt  # pylint: disable=wrong-import-position
 
 
-def load_config(path: str):
-  spec = importlib.util.spec_from_file_location('run_config', path)
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  return module.get_config()
-
-
-def median_scaled(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
-  return pred * np.median(gt) / np.median(pred)
-
-
-def depth_rows(model, variables, config, images: np.ndarray, gts: np.ndarray) -> list[str]:
-  """Per-scale AbsRel and median depth, then scale 0's shape (log-log slope, far-fifth bias)."""
+def scale_disparities(model, variables, config, images: np.ndarray) -> list[np.ndarray]:
+  """Every output scale's scaled disparity (1 / depth), upsampled to the frames' size."""
   disps = model.apply(variables, jnp.asarray(images), train=False,
                       method=EndoFASt3r.disparities)
-  size = images.shape[1:3]
-  rows, scale0 = [], None
-  for s, disp in enumerate(disps):
-    disp = jax.image.resize(disp, (len(images),) + size + (1,), 'bilinear')
-    depth = np.asarray(geometry.disp_to_depth(
-        disp, config.model.depth.min_depth, config.model.depth.max_depth)[1])[..., 0]
-    errors = [np.mean(np.abs(median_scaled(d[g > 0], g[g > 0]) - g[g > 0]) / g[g > 0])
-              for d, g in zip(depth, gts)]
-    rows.append(f'  depth scale {s}: AbsRel {np.mean(errors):.3f}, '
-                f'median depth {np.median(depth):.3f}')
-    scale0 = depth if s == 0 else scale0
+  size = (len(images),) + images.shape[1:3] + (1,)
+  return [depth_metrics.disp_to_scaled_disp(np.asarray(jax.image.resize(d, size, 'bilinear')),
+                                            config.model.depth.min_depth,
+                                            config.model.depth.max_depth)[..., 0]
+          for d in disps]
+
+
+def depth_rows(scaled: list[np.ndarray], gts: np.ndarray, config) -> tuple[list[str], float]:
+  """Per-scale AbsRel (the evaluation's own per-image protocol) and median depth, scale 0's
+  shape (log-log slope, far-fifth bias); and scale 0's median depth / GT ratio."""
+  rows, ratios = [], None
+  for s, disp in enumerate(scaled):
+    frames = [depth_metrics.evaluate_frame(d, g, min_depth=config.eval.min_depth,
+                                           max_depth=config.eval.max_depth)
+              for d, g in zip(disp, gts)]
+    rows.append(f'  depth scale {s}: AbsRel {np.mean([f.errors[0] for f in frames]):.3f}, '
+                f'median depth {np.median(1.0 / disp):.3f}')
+    ratios = [f.ratio for f in frames] if s == 0 else ratios
   log_error, log_gt = [], []
-  for d, g in zip(scale0, gts):
+  for d, g, ratio in zip(1.0 / scaled[0], gts, ratios):
     valid = g > 0
-    log_error.append(np.log(median_scaled(d[valid], g[valid]) / g[valid]))
+    log_error.append(np.log(d[valid] * ratio / g[valid]))
     log_gt.append(np.log(g[valid] / np.median(g[valid])))
   log_error, log_gt = np.concatenate(log_error), np.concatenate(log_gt)
   slope = np.polyfit(log_gt, log_gt + log_error, 1)[0]
   far = log_gt >= np.quantile(log_gt, 0.8)
   rows.append(f'  depth shape: log-log slope {slope:.3f}, mean log error of the farthest '
               f'fifth {log_error[far].mean():+.3f}')
-  return rows
+  return rows, float(np.median(1.0 / np.asarray(ratios)))
 
 
 def pose_rows(predictor, sequences, every: int, depth_ratio: float) -> list[str]:
@@ -106,7 +102,7 @@ def main(argv: list[str] | None = None) -> None:
   parser.add_argument('--split', default='val', help='synthetic split role (val)')
   parser.add_argument('--every', type=int, default=10, help='frame stride (10)')
   args = parser.parse_args(argv)
-  config = load_config(args.config)
+  config = foundation.load_config(args.config)
   sequences = foundation.load_sequences(config.data.root, args.split, config.data.height,
                                         config.data.width)
   images = np.concatenate([s.frames[::args.every] for s in sequences])
@@ -117,12 +113,9 @@ def main(argv: list[str] | None = None) -> None:
   for step in steps:
     model, variables, built = predictors.load_trained(config, args.checkpoint, step)
     predictor = predictors.trained(built, model, variables)
-    depth = 1.0 / predictor.depth(images)
-    depth_ratio = float(np.median([np.median(d[g > 0]) / np.median(g[g > 0])
-                                   for d, g in zip(depth, gts)]))
+    rows, depth_ratio = depth_rows(scale_disparities(model, variables, built, images), gts, built)
     print(f'step {step}')
-    for row in (depth_rows(model, variables, built, images, gts)
-                + pose_rows(predictor, sequences, args.every, depth_ratio)):
+    for row in rows + pose_rows(predictor, sequences, args.every, depth_ratio):
       print(row)
 
 

@@ -295,19 +295,24 @@ def train_pose(model, data, val, *, steps: int, batch: int, learning_rate: float
 
 def evaluate_pose(model, params, val: list[Sequence_]) -> dict:
   """Median rotation and translation-direction errors (degrees) on val pairs one frame apart,
-  and the translation error of a constant forward motion (0, 0, 1) beside them."""
+  the translation error of a constant forward motion (0, 0, 1) beside them, and the median
+  cosine between the translation of pose(a, b) and of pose(b, a)⁻¹: 1 for a model that reads
+  the motion, −1 for one that gives a pair the same forward motion in either order."""
   apply = jax.jit(lambda a, b: model.apply({'params': params}, a, b)['pose'])
-  rot, trans, forward = [], [], []
+  rot, trans, forward, swap = [], [], [], []
   for seq in val:
     x = (2.0 * seq.frames - 1.0).astype(np.float32)
     pred = np.asarray(apply(x[:-1], x[1:]))
+    back = np.linalg.inv(np.asarray(apply(x[1:], x[:-1]), np.float64))
     gt = np.linalg.inv(seq.cam_to_world[:-1]) @ seq.cam_to_world[1:]
     rot.append(rotation_error_deg(pred, gt))
     trans.append(translation_error_deg(pred, gt))
     forward.append(translation_error_deg(np.broadcast_to(CONSTANT_FORWARD, gt.shape), gt))
-  return {'rotation_deg_median': float(np.median(np.concatenate(rot))),
-          'translation_deg_median': float(np.median(np.concatenate(trans))),
-          'constant_forward_translation_deg_median': float(np.median(np.concatenate(forward)))}
+    swap.append(np.cos(np.radians(translation_error_deg(pred, back))))
+  median = lambda values: float(np.median(np.concatenate(values)))
+  return {'rotation_deg_median': median(rot), 'translation_deg_median': median(trans),
+          'constant_forward_translation_deg_median': median(forward),
+          'swap_consistency_cosine_median': median(swap)}
 
 
 def write_safetensors(path: pathlib.Path, state: dict[str, np.ndarray], meta: dict) -> None:

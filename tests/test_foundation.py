@@ -3,7 +3,9 @@ against numpy, the pretraining batches against the sequences they are drawn from
 shipped checkpoints (endofast3r_jax/data/foundation/) loading into configs/demo.py's model and
 the zero-shot predictors, every leaf equal to the file's tensor in Flax layout."""
 
+import json
 import logging
+import math
 import pathlib
 import re
 
@@ -184,6 +186,54 @@ def test_pose_batch_pairs_frames_in_temporal_order_with_their_relative_pose(rng,
     gaps.add(b - a)
     flips.append(flip_a)
   assert len(gaps) > 3 and 0 < sum(flips) < len(flips)
+
+
+class _IndexReadingPose:
+  """A stand-in pose network for evaluate_pose: reads each view's frame index off its constant
+  image and returns the GT relative pose (``reads_motion``) or a forward motion whatever the
+  order."""
+
+  def __init__(self, cam_to_world: np.ndarray, reads_motion: bool):
+    self.cam_to_world, self.reads_motion = jnp.asarray(cam_to_world, jnp.float32), reads_motion
+
+  def apply(self, variables, view1, view2):
+    del variables
+    if not self.reads_motion:
+      return {'pose': jnp.broadcast_to(jnp.asarray(foundation.CONSTANT_FORWARD, jnp.float32),
+                                       (view1.shape[0], 4, 4))}
+    index = lambda view: jnp.round((view[:, 0, 0, 0] + 1.0) / 2.0 * 100.0).astype(jnp.int32)
+    c2w = self.cam_to_world
+    return {'pose': jnp.linalg.inv(c2w[index(view1)]) @ c2w[index(view2)]}
+
+
+@pytest.mark.parametrize('reads_motion', [True, False])
+def test_evaluate_pose_scores_direction_rotation_and_order_consistency(rng, reads_motion):
+  poses = np.tile(np.eye(4), (FRAMES, 1, 1))
+  poses[:, :3, :3] = Rotation.from_rotvec(np.outer(np.arange(FRAMES), [0.0, 0.01, 0.0])).as_matrix()
+  poses[:, :3, 3] = np.cumsum(rng.normal([0.2, 0.0, 1.0], 0.2, (FRAMES, 3)), axis=0)
+  frames = np.broadcast_to((np.arange(FRAMES) / 100.0)[:, None, None, None], (FRAMES, H, W, 3))
+  seq = foundation.Sequence_(frames.astype(np.float32), np.ones((FRAMES, H, W), np.float32), poses)
+  metrics = foundation.evaluate_pose(_IndexReadingPose(poses, reads_motion), {}, [seq])
+  gt = np.linalg.inv(poses[:-1]) @ poses[1:]
+  forward = np.median(foundation.translation_error_deg(
+      np.broadcast_to(foundation.CONSTANT_FORWARD, gt.shape), gt))
+  assert metrics['constant_forward_translation_deg_median'] == pytest.approx(forward, rel=1e-6)
+  assert forward > 5.0
+  if reads_motion:
+    assert metrics['translation_deg_median'] < 0.1 and metrics['rotation_deg_median'] < 0.1
+    assert metrics['swap_consistency_cosine_median'] == pytest.approx(1.0, abs=1e-5)
+  else:  # the order-blind forward motion: its own error, and the reverse pair disagrees
+    assert metrics['translation_deg_median'] == pytest.approx(forward, rel=1e-5)
+    assert metrics['rotation_deg_median'] == pytest.approx(np.degrees(0.01), rel=1e-3)
+    assert metrics['swap_consistency_cosine_median'] == pytest.approx(-1.0, abs=1e-5)
+
+
+def test_shipped_pose_record_holds_every_evaluate_pose_metric():
+  record = json.loads((SHIPPED / foundation.RECORD_FILE).read_text())['pose']['val']
+  assert set(record) == {'rotation_deg_median', 'translation_deg_median',
+                         'constant_forward_translation_deg_median',
+                         'swap_consistency_cosine_median'}
+  assert all(math.isfinite(v) for v in record.values())
 
 
 def test_pose_batch_gives_both_views_the_same_lighting_change(rng):

@@ -428,3 +428,26 @@ def test_imagenet_input_normalization_is_normalising_by_hand(rng):
   np.testing.assert_allclose(raw[0], x * [1.0, -2.0, 3.0], rtol=1e-6)
   with pytest.raises(ValueError, match=r"input_normalization must be none or imagenet, got 'dinov2'"):
     _disparities('dinov2', jnp.asarray(x))
+
+
+def test_pose_by_gap_tells_a_motion_reader_from_an_order_blind_model(rng):
+  """tools/pose_by_gap.py's row: zero error and swap cosine 1 for a pose function that returns
+  the GT motion of the frames it is shown, swap cosine -1 for a constant forward motion."""
+  import sys  # pylint: disable=g-import-not-at-top
+  sys.path.insert(0, str(SHIPPED.parents[2] / 'tools'))
+  import pose_by_gap  # pylint: disable=g-import-not-at-top
+  poses = np.tile(np.eye(4), (FRAMES, 1, 1))
+  poses[:, :3, :3] = Rotation.from_rotvec(np.outer(np.arange(FRAMES), [0.0, 0.02, 0.0])).as_matrix()
+  poses[:, :3, 3] = np.cumsum(rng.normal([0.4, 0.0, 1.0], 0.2, (FRAMES, 3)), axis=0)
+  frames = np.broadcast_to((np.arange(FRAMES) / 100.0)[:, None, None, None], (FRAMES, H, W, 3))
+  seq = foundation.Sequence_(frames, np.ones((FRAMES, H, W)), poses)
+  index = lambda views: np.round(views[:, 0, 0, 0] * 100.0).astype(int)
+  reader = lambda a, b: np.linalg.inv(poses[index(a)]) @ poses[index(b)]
+  blind = lambda a, b: np.broadcast_to(foundation.CONSTANT_FORWARD, (len(a), 4, 4))
+  pattern = (r'gap 3: direction ([\d.]+) deg \(constant forward ([\d.]+)\), rotation ([\d.]+) deg '
+             r'\(GT rotation ([\d.]+)\), swap cosine (-?[\d.]+)')
+  read = [float(v) for v in re.fullmatch(pattern, pose_by_gap.gap_row(reader, [seq], 3)).groups()]
+  assert read[0] == 0.0 and read[2] == 0.0 and read[1] > 5.0 and read[4] == 1.0
+  assert read[3] == pytest.approx(np.degrees(0.06), abs=0.01)
+  blind_row = [float(v) for v in re.fullmatch(pattern, pose_by_gap.gap_row(blind, [seq], 3)).groups()]
+  assert blind_row[0] == blind_row[1] == read[1] and blind_row[2] == read[3] and blind_row[4] == -1.0

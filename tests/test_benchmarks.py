@@ -38,3 +38,42 @@ def test_torch_and_jax_main_phase_steps_agree(quick_settings):
   assert result['jax_trainable_params'] == result['torch_trainable_params'] > 0
   assert result['torch_over_jax'] == pytest.approx(
       result['torch_step_s'] / result['jax_step_s'], rel=0.01, abs=1e-3)
+
+
+_LIBRARY_PROBE = r'''
+import sys, jax, jax.numpy as jnp, numpy as np
+rng = np.random.default_rng(0)
+x, w = rng.standard_normal((64, 96), np.float32), rng.standard_normal((96, 48), np.float32)
+img, k = rng.standard_normal((1, 32, 40, 32), np.float32), rng.standard_normal((3, 3, 32, 32), np.float32)
+dot = jax.jit(lambda x, w: x @ w)
+conv = jax.jit(lambda i, k: jax.lax.conv_general_dilated(
+    i, k, (1, 1), 'SAME', dimension_numbers=('NHWC', 'HWIO', 'NHWC')))
+ref_conv = np.zeros((1, 32, 40, 32))
+padded = np.pad(img, ((0, 0), (1, 1), (1, 1), (0, 0)))
+for dy in range(3):
+  for dx in range(3):
+    ref_conv += padded[:, dy:dy + 32, dx:dx + 40] @ k[dy, dx]
+np.testing.assert_allclose(dot(x, w), x.astype(np.float64) @ w, rtol=1e-4, atol=1e-4)
+np.testing.assert_allclose(conv(img, k), ref_conv, rtol=1e-4, atol=1e-4)
+hlo = dot.lower(x, w).compile().as_text() + conv.lower(img, k).compile().as_text()
+print('ynn' if 'ynn_fusion' in hlo else '', 'onednn' if 'onednn_fusion' in hlo else '')
+'''
+
+
+@pytest.mark.parametrize('name', ['ynnpack', 'eigen', 'onednn-dot+ynnpack-conv',
+                                  'onednn-dot+eigen-conv'])
+def test_every_cpu_library_candidate_takes_effect_and_computes_right(name, subprocess_env):
+  """Each of benchmarks/cpu_backends.py's XLA_FLAGS sets gives the numpy dot and convolution,
+  through the library it names (so a renamed or ignored flag fails here)."""
+  import subprocess  # pylint: disable=g-import-not-at-top
+  import sys  # pylint: disable=g-import-not-at-top
+  from benchmarks import cpu_backends  # pylint: disable=g-import-not-at-top
+  env = dict(subprocess_env, XLA_FLAGS=cpu_backends.CANDIDATES[name])
+  for optimising_off in ('JAX_DISABLE_MOST_OPTIMIZATIONS', 'JAX_COMPILATION_CACHE_DIR'):
+    env.pop(optimising_off)  # the library fusions are optimisation passes, and uncached
+  done = subprocess.run([sys.executable, '-c', _LIBRARY_PROBE], env=env, capture_output=True,
+                        text=True, check=False)
+  assert done.returncode == 0, done.stderr[-2000:]
+  used = set(done.stdout.split())
+  assert used == {'eigen': set(), 'ynnpack': {'ynn'}, 'onednn-dot+eigen-conv': {'onednn'},
+                  'onednn-dot+ynnpack-conv': {'ynn', 'onednn'}}[name], done.stdout

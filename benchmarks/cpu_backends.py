@@ -83,7 +83,11 @@ def main() -> None:
   print(f'{"library":>24} | {"matmul GFLOP/s jax/torch":>24} | {"depth 1x ms jax/torch":>22} | '
         f'{"depth 4x ms jax/torch":>22} | {"pose ms jax/torch":>20}')
   for name in args.only or CANDIDATES:
-    r = measure(CANDIDATES[name], args.repeats, args.pose_repeats)
+    try:
+      r = measure(CANDIDATES[name], args.repeats, args.pose_repeats)
+    except RuntimeError as error:  # a library that cannot compile these programs
+      print(f'{name:>24} | failed: {str(error).strip().splitlines()[-1]}', flush=True)
+      continue
     cell = lambda key, fmt: f'{r[key + "_jax"]:{fmt}} / {r[key + "_torch"]:{fmt}}'
     print(f'{name:>24} | {cell("matmul", ".0f"):>24} | {cell("depth1", ".1f"):>22} | '
           f'{cell("depth4", ".1f"):>22} | {cell("pose", ".0f"):>20}', flush=True)

@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from endofast3r_jax.adapters import AdaptedDense, AdapterSpec
+from endofast3r_jax.models.attention import dot_product_attention
 
 LAYER_NORM_EPS = 1e-6  # every norm of Reloc3r (docs/pose.md); torch's default 1e-5 is unused
 ROPE_BASE = 100.0  # pos_embed='RoPE100'
@@ -69,7 +70,7 @@ def _split_heads(x: jnp.ndarray, num_heads: int) -> jnp.ndarray:
 
 def _attend(q: jnp.ndarray, k: jnp.ndarray, v: jnp.ndarray) -> jnp.ndarray:
   """softmax(q kᵀ / sqrt(d)) v on ``[B, N, heads, d]``; the softmax runs in float32."""
-  out = jax.nn.dot_product_attention(q, k, v)
+  out = dot_product_attention(q, k, v)
   return out.reshape(out.shape[:2] + (-1,))
 
 

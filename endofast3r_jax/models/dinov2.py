@@ -24,11 +24,11 @@ from __future__ import annotations
 import dataclasses
 import chex
 import flax.linen as nn
-import jax
 import jax.numpy as jnp
 
 from endofast3r_jax import resize
 from endofast3r_jax.adapters import AdaptedDense, AdapterSpec
+from endofast3r_jax.models.attention import dot_product_attention
 
 POS_EMBED_INTERPOLATIONS = ('hf', 'original')
 _ORIGINAL_OFFSET = 0.1  # the Depth-Anything-V2 / DINOv2 `interpolate_offset`
@@ -107,8 +107,7 @@ class Attention(nn.Module):
     q = split(AdaptedDense(width, self.query_adapter, self.dtype, name='query')(x, train=train))
     k = split(AdaptedDense(width, None, self.dtype, name='key')(x, train=train))
     v = split(AdaptedDense(width, self.value_adapter, self.dtype, name='value')(x, train=train))
-    # The XLA path computes the softmax in float32 whatever the compute dtype.
-    out = jax.nn.dot_product_attention(q, k, v, scale=head_dim ** -0.5)
+    out = dot_product_attention(q, k, v, scale=head_dim ** -0.5)
     return AdaptedDense(width, None, self.dtype, name='proj')(out.reshape(batch, tokens, width))
 
 

@@ -1,0 +1,78 @@
+"""Attention on CPU: jax.nn.dot_product_attention, models/attention.py and torch's
+scaled_dot_product_attention, forward and gradient, at the two ViTs' sizes.
+
+    python3 benchmarks/attention.py [--repeats 9]
+
+Sizes: Reloc3r's ViT-L at 400x512 (800 tokens, 16 heads of 64, the pair's two views), DA V2
+Small at 256x320 (415 tokens, 6 heads of 64, batch 1 and 4) and the demo's largest (80
+tokens, 3 heads of 32, batch 24). Reports medians in ms and torch / JAX.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from endofast3r_jax.models import attention  # noqa: E402
+
+SIZES = {  # name: (batch, tokens, heads, head_dim)
+    'Reloc3r ViT-L, 2 views': (2, 800, 16, 64),
+    'DA V2 Small, batch 1': (1, 415, 6, 64),
+    'DA V2 Small, batch 4': (4, 415, 6, 64),
+    'demo Reloc3r, 24 views': (24, 80, 3, 32),
+}
+
+
+def _median_ms(fn, repeats: int) -> float:
+  fn()
+  times = []
+  for _ in range(repeats):
+    start = time.perf_counter()
+    fn()
+    times.append(time.perf_counter() - start)
+  return 1e3 * statistics.median(times)
+
+
+def main() -> None:
+  parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  parser.add_argument('--repeats', type=int, default=9)
+  args = parser.parse_args()
+  print('command: python3 ' + ' '.join(sys.argv))
+  print(f'jax {jax.__version__}, torch {torch.__version__} ({torch.get_num_threads()} threads)')
+  print(f'{"size":>24} | {"jax.nn fwd":>10} {"ours fwd":>9} {"torch fwd":>9} {"torch/ours":>10} | '
+        f'{"jax.nn grad":>11} {"ours grad":>9} {"torch grad":>10} {"torch/ours":>10}')
+  rng = np.random.default_rng(0)
+  for name, (batch, tokens, heads, dim) in SIZES.items():
+    q, k, v = (rng.standard_normal((batch, tokens, heads, dim)).astype(np.float32)
+               for _ in range(3))
+    w = rng.standard_normal(q.shape).astype(np.float32)
+    row = []
+    for fn in (jax.nn.dot_product_attention, attention.dot_product_attention):
+      forward = jax.jit(fn)
+      grad = jax.jit(jax.grad(lambda q, k, v, fn=fn: jnp.sum(fn(q, k, v) * w), argnums=(0, 1, 2)))
+      row.append((_median_ms(lambda: forward(q, k, v).block_until_ready(), args.repeats),
+                  _median_ms(lambda: jax.block_until_ready(grad(q, k, v)), args.repeats)))
+    tq, tk, tv = (torch.from_numpy(t).transpose(1, 2).contiguous() for t in (q, k, v))
+    tw = torch.from_numpy(w).transpose(1, 2)
+    sdpa = torch.nn.functional.scaled_dot_product_attention
+    with torch.inference_mode():
+      torch_fwd = _median_ms(lambda: sdpa(tq, tk, tv), args.repeats)
+    leaves = [t.clone().requires_grad_() for t in (tq, tk, tv)]
+    torch_grad = _median_ms(
+        lambda: torch.autograd.grad((sdpa(*leaves) * tw).sum(), leaves), args.repeats)
+    (nn_fwd, nn_grad), (our_fwd, our_grad) = row
+    print(f'{name:>24} | {nn_fwd:10.2f} {our_fwd:9.2f} {torch_fwd:9.2f} {torch_fwd / our_fwd:10.2f} | '
+          f'{nn_grad:11.2f} {our_grad:9.2f} {torch_grad:10.2f} {torch_grad / our_grad:10.2f}')
+
+
+if __name__ == '__main__':
+  main()

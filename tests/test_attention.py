@@ -58,3 +58,25 @@ def test_cpu_program_runs_one_head_at_a_time_when_the_logits_are_large(rng):
   small = tuple(t[:, :40] for t in (q, k, v))
   small_hlo = jax.jit(attention.dot_product_attention).lower(*small).as_text()
   assert 'while' not in small_hlo  # small logits: jax.nn.dot_product_attention's fused path
+
+
+def test_training_mode_keeps_the_fused_path(rng):
+  """The modules pass inference=not train: a training step's program has no per-head loop
+  (whose residuals cost memory under remat), whatever the size."""
+  q, k, v = _qkv(rng)
+  hlo = jax.jit(lambda q, k, v: attention.dot_product_attention(q, k, v, inference=False)).lower(
+      q, k, v).as_text()
+  assert 'while' not in hlo
+
+
+@pytest.mark.parametrize('train', [False, True])
+def test_vit_blocks_take_the_per_head_path_only_outside_training(rng, train):
+  from endofast3r_jax.models import croco, dinov2  # pylint: disable=g-import-not-at-top
+  x = jnp.asarray(rng.standard_normal((1, 400, 32)), jnp.float32)  # 4 heads: 2.4 MiB of logits
+  positions = croco.patch_positions(20, 20)
+  for block, args in ((croco.EncoderBlock(4), (x, positions)),
+                      (croco.DecoderBlock(4), (x, x, positions, positions)),
+                      (dinov2.Attention(4), (x,))):
+    params = block.init(jax.random.key(0), *args)
+    hlo = jax.jit(lambda p, args: block.apply(p, *args, train=train)).lower(params, args).as_text()
+    assert ('while' in hlo) == (not train), type(block).__name__

@@ -5,8 +5,8 @@ them back for the max, the exponential, the sum, the division and the product wi
 Reloc3r's 800 tokens that is 82 MB per pass, and on CPU each pass is bound by memory
 bandwidth: a ViT-L attention took 130 ms against 22 ms for torch's fused kernel. Run one head
 at a time (``lax.map``), each head's logits stay in cache: 42–50 ms, and its gradient 201 ms
-instead of 367 (docs/training.md, "CPU kernel libraries"). Other platforms, and logits small
-enough for the cache, keep jax.nn.dot_product_attention.
+instead of 367 (docs/training.md, "CPU kernel libraries"). Training steps, other platforms
+and logits small enough for the cache keep jax.nn.dot_product_attention.
 """
 
 from __future__ import annotations
@@ -35,13 +35,19 @@ PER_HEAD_MIN_LOGIT_BYTES = 2 << 20
 
 
 def dot_product_attention(q: jnp.ndarray, k: jnp.ndarray, v: jnp.ndarray,
-                          scale: float | None = None) -> jnp.ndarray:
+                          scale: float | None = None, *, inference: bool = True) -> jnp.ndarray:
   """softmax(q kᵀ · scale) v on ``[B, N, heads, d]`` (``scale`` defaults to d^-1/2), the
-  softmax in float32 whatever the compute dtype, as jax.nn.dot_product_attention's XLA path."""
+  softmax in float32 whatever the compute dtype, as jax.nn.dot_product_attention's XLA path.
+
+  ``inference=False`` (the modules' ``train=True``) always takes the fused path: under ``grad``
+  and ``remat`` the per-head loop's residuals raised the paper step's XLA temporaries from
+  7.7 to 18.4 GiB, more than this project's CPU machine holds, and XLA's cost analysis counts
+  a loop body once, so the step's FLOP count would read low.
+  """
   scale = q.shape[-1] ** -0.5 if scale is None else scale
   fused = functools.partial(jax.nn.dot_product_attention, scale=scale)
   batch, queries, heads, _ = q.shape
-  if batch * heads * queries * k.shape[1] * 4 < PER_HEAD_MIN_LOGIT_BYTES:
+  if not inference or batch * heads * queries * k.shape[1] * 4 < PER_HEAD_MIN_LOGIT_BYTES:
     return fused(q, k, v)
   return jax.lax.platform_dependent(
       q, k, v, cpu=functools.partial(_one_head_at_a_time, scale=scale), default=fused)

@@ -68,9 +68,9 @@ def _split_heads(x: jnp.ndarray, num_heads: int) -> jnp.ndarray:
   return x.reshape(x.shape[:-1] + (num_heads, x.shape[-1] // num_heads))
 
 
-def _attend(q: jnp.ndarray, k: jnp.ndarray, v: jnp.ndarray) -> jnp.ndarray:
+def _attend(q: jnp.ndarray, k: jnp.ndarray, v: jnp.ndarray, train: bool) -> jnp.ndarray:
   """softmax(q kᵀ / sqrt(d)) v on ``[B, N, heads, d]``; the softmax runs in float32."""
-  out = dot_product_attention(q, k, v)
+  out = dot_product_attention(q, k, v, inference=not train)
   return out.reshape(out.shape[:2] + (-1,))
 
 
@@ -90,7 +90,7 @@ class Attention(nn.Module):
     q, k, v = (_split_heads(t, self.num_heads) for t in (q, k, v))
     q = rope_2d(q, positions, self.rope_base)
     k = rope_2d(k, positions, self.rope_base)
-    out = _attend(q, k, v)
+    out = _attend(q, k, v, train)
     return nn.Dense(width, dtype=self.dtype, kernel_init=dense_kernel_init, name='proj')(out)
 
 
@@ -102,7 +102,7 @@ class CrossAttention(nn.Module):
 
   @nn.compact
   def __call__(self, query: jnp.ndarray, memory: jnp.ndarray, query_positions: jnp.ndarray,
-               memory_positions: jnp.ndarray) -> jnp.ndarray:
+               memory_positions: jnp.ndarray, train: bool = False) -> jnp.ndarray:
     width = query.shape[-1]
     dense = lambda name: nn.Dense(width, dtype=self.dtype, kernel_init=dense_kernel_init,
                                   name=name)
@@ -111,7 +111,7 @@ class CrossAttention(nn.Module):
     v = _split_heads(dense('projv')(memory), self.num_heads)
     q = rope_2d(q, query_positions, self.rope_base)
     k = rope_2d(k, memory_positions, self.rope_base)
-    return dense('proj')(_attend(q, k, v))
+    return dense('proj')(_attend(q, k, v, train))
 
 
 class Mlp(nn.Module):
@@ -164,6 +164,6 @@ class DecoderBlock(nn.Module):
         _norm(self.dtype, 'norm1')(x), positions, train)
     memory = _norm(self.dtype, 'norm_y')(memory)
     x = x + CrossAttention(self.num_heads, self.rope_base, self.dtype, name='cross_attn')(
-        _norm(self.dtype, 'norm2')(x), memory, positions, memory_positions)
+        _norm(self.dtype, 'norm2')(x), memory, positions, memory_positions, train)
     mlp = Mlp(int(width * self.mlp_ratio), self.dtype, name='mlp')
     return x + mlp(_norm(self.dtype, 'norm3')(x))

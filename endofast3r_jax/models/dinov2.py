@@ -107,7 +107,7 @@ class Attention(nn.Module):
     q = split(AdaptedDense(width, self.query_adapter, self.dtype, name='query')(x, train=train))
     k = split(AdaptedDense(width, None, self.dtype, name='key')(x, train=train))
     v = split(AdaptedDense(width, self.value_adapter, self.dtype, name='value')(x, train=train))
-    out = dot_product_attention(q, k, v, scale=head_dim ** -0.5)
+    out = dot_product_attention(q, k, v, scale=head_dim ** -0.5, inference=not train)
     return AdaptedDense(width, None, self.dtype, name='proj')(out.reshape(batch, tokens, width))
 
 

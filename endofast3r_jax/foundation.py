@@ -293,26 +293,37 @@ def train_pose(model, data, val, *, steps: int, batch: int, learning_rate: float
   return params, evaluate_pose(model, params, val)
 
 
-def evaluate_pose(model, params, val: list[Sequence_]) -> dict:
-  """Median rotation and translation-direction errors (degrees) on val pairs one frame apart,
-  the translation error of a constant forward motion (0, 0, 1) beside them, and the median
-  cosine between the translation of pose(a, b) and of pose(b, a)⁻¹: 1 for a model that reads
-  the motion, −1 for one that gives a pair the same forward motion in either order."""
-  apply = jax.jit(lambda a, b: model.apply({'params': params}, a, b)['pose'])
-  rot, trans, forward, swap = [], [], [], []
-  for seq in val:
-    x = (2.0 * seq.frames - 1.0).astype(np.float32)
-    pred = np.asarray(apply(x[:-1], x[1:]))
-    back = np.linalg.inv(np.asarray(apply(x[1:], x[:-1]), np.float64))
-    gt = np.linalg.inv(seq.cam_to_world[:-1]) @ seq.cam_to_world[1:]
+def pose_errors(pose: Callable[[np.ndarray, np.ndarray], np.ndarray],
+                sequences: list[Sequence_], gap: int) -> dict[str, float]:
+  """Medians over the pairs (t, t + gap) of ``sequences``, through ``pose(first, second)`` on
+  frames in [0, 1]: rotation and translation-direction errors (degrees), a constant forward
+  motion's direction error, the GT rotation's size, and the cosine between the translations of
+  pose(a, b) and pose(b, a)⁻¹ (1 for a model that reads the motion, −1 for one that gives a
+  pair the same forward motion in either order)."""
+  rot, trans, forward, gt_rot, swap = [], [], [], [], []
+  for seq in sequences:
+    first, second = seq.frames[:-gap], seq.frames[gap:]
+    pred = np.asarray(pose(first, second))
+    back = np.linalg.inv(np.asarray(pose(second, first), np.float64))
+    gt = np.linalg.inv(seq.cam_to_world[:-gap]) @ seq.cam_to_world[gap:]
     rot.append(rotation_error_deg(pred, gt))
     trans.append(translation_error_deg(pred, gt))
     forward.append(translation_error_deg(np.broadcast_to(CONSTANT_FORWARD, gt.shape), gt))
+    gt_rot.append(rotation_error_deg(np.broadcast_to(np.eye(4), gt.shape), gt))
     swap.append(np.cos(np.radians(translation_error_deg(pred, back))))
   median = lambda values: float(np.median(np.concatenate(values)))
   return {'rotation_deg_median': median(rot), 'translation_deg_median': median(trans),
           'constant_forward_translation_deg_median': median(forward),
-          'swap_consistency_cosine_median': median(swap)}
+          'gt_rotation_deg_median': median(gt_rot), 'swap_consistency_cosine_median': median(swap)}
+
+
+def evaluate_pose(model, params, val: list[Sequence_]) -> dict:
+  """:func:`pose_errors` on val pairs one frame apart, without the GT rotation's size."""
+  apply = jax.jit(lambda a, b: model.apply({'params': params}, a, b)['pose'])
+  signed = lambda x: (2.0 * x - 1.0).astype(np.float32)
+  errors = pose_errors(lambda a, b: apply(signed(a), signed(b)), val, gap=1)
+  del errors['gt_rotation_deg_median']
+  return errors
 
 
 def write_safetensors(path: pathlib.Path, state: dict[str, np.ndarray], meta: dict) -> None:

@@ -18,8 +18,6 @@ import argparse
 import os
 import sys
 
-import numpy as np
-
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from endofast3r_jax import foundation  # pylint: disable=wrong-import-position
@@ -27,22 +25,11 @@ from endofast3r_jax.evaluation import predictors  # pylint: disable=wrong-import
 
 
 def gap_row(pose, sequences: list[foundation.Sequence_], gap: int) -> str:
-  direction, forward, rotation, gt_rotation, swap = [], [], [], [], []
-  for seq in sequences:
-    first, second = seq.frames[:-gap], seq.frames[gap:]
-    pred = np.asarray(pose(first, second), np.float64)
-    back = np.linalg.inv(np.asarray(pose(second, first), np.float64))
-    gt = np.linalg.inv(seq.cam_to_world[:-gap]) @ seq.cam_to_world[gap:]
-    direction.append(foundation.translation_error_deg(pred, gt))
-    forward.append(foundation.translation_error_deg(
-        np.broadcast_to(foundation.CONSTANT_FORWARD, gt.shape), gt))
-    rotation.append(foundation.rotation_error_deg(pred, gt))
-    gt_rotation.append(foundation.rotation_error_deg(np.broadcast_to(np.eye(4), gt.shape), gt))
-    swap.append(np.cos(np.radians(foundation.translation_error_deg(pred, back))))
-  median = lambda values: float(np.median(np.concatenate(values)))
-  return (f'gap {gap}: direction {median(direction):.1f} deg (constant forward '
-          f'{median(forward):.1f}), rotation {median(rotation):.2f} deg (GT rotation '
-          f'{median(gt_rotation):.2f}), swap cosine {median(swap):.2f}')
+  e = foundation.pose_errors(pose, sequences, gap)
+  return (f'gap {gap}: direction {e["translation_deg_median"]:.1f} deg (constant forward '
+          f'{e["constant_forward_translation_deg_median"]:.1f}), rotation '
+          f'{e["rotation_deg_median"]:.2f} deg (GT rotation {e["gt_rotation_deg_median"]:.2f}), '
+          f'swap cosine {e["swap_consistency_cosine_median"]:.2f}')
 
 
 def main() -> None:

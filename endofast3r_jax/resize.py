@@ -1,8 +1,8 @@
 """Image resizing with the exact semantics of ``torch.nn.functional.interpolate`` (no antialias).
 
 ``jax.image.resize`` follows a different coordinate rule and kernel, so the ports here build,
-per axis, a static (out, in) interpolation matrix in numpy and apply it with einsum. That is
-exact, jit-able (shapes are static), differentiable, and cheap for the sizes this project uses.
+per axis, a static (out, in) interpolation matrix in numpy and apply its few nonzeros per row as
+gathers. That is exact, jit-able (shapes are static) and differentiable.
 All functions take NHWC arrays.
 """
 
@@ -71,14 +71,49 @@ def interpolation_matrix(in_size: int, out_size: int, mode: str, align_corners: 
   raise ValueError(f'unknown interpolation mode {mode!r}')
 
 
+def _taps(matrix: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+  """The nonzeros of each row of an (out, in) matrix: source indices and weights [out, k],
+  padded with weight 0 to the longest row (2 taps for bilinear, 4 for bicubic, 1 nearest)."""
+  rows = [np.flatnonzero(row) for row in matrix]
+  k = max(1, max(len(r) for r in rows))
+  indices = np.zeros((len(rows), k), np.int32)
+  weights = np.zeros((len(rows), k), np.float32)
+  for o, cols in enumerate(rows):
+    indices[o, :len(cols)] = cols
+    weights[o, :len(cols)] = matrix[o, cols]
+  return indices, weights
+
+
+def _gather_taps(x: jnp.ndarray, indices: np.ndarray, weights: np.ndarray,
+                 axis: int) -> jnp.ndarray:
+  shape = [1] * x.ndim
+  shape[axis] = len(indices)
+  out = None
+  for t in range(indices.shape[1]):
+    term = jnp.take(x, indices[:, t], axis=axis) * jnp.asarray(weights[:, t], x.dtype).reshape(shape)
+    out = term if out is None else out + term
+  return out
+
+
+def _along_axis(x: jnp.ndarray, matrix: np.ndarray, axis: int) -> jnp.ndarray:
+  """``matrix`` applied along ``axis`` as a few gathers, not a dense product (docs/training.md,
+  "CPU kernel libraries"); the gradient gathers with the transposed matrix's taps, because the
+  scatter that autodiff would make of a gather is slow on CPU."""
+  forward, backward = _taps(matrix), _taps(matrix.T)
+
+  @jax.custom_vjp
+  def apply(v):
+    return _gather_taps(v, *forward, axis)
+
+  apply.defvjp(lambda v: (apply(v), None),
+               lambda _, g: (_gather_taps(g, *backward, axis),))
+  return apply(x)
+
+
 def _apply(x: jnp.ndarray, mh: np.ndarray, mw: np.ndarray) -> jnp.ndarray:
   if x.ndim != 4:
     raise ValueError(f'expected an NHWC array, got shape {x.shape}')
-  mh = jnp.asarray(mh, dtype=x.dtype)
-  mw = jnp.asarray(mw, dtype=x.dtype)
-  hi = jax.lax.Precision.HIGHEST
-  y = jnp.einsum('oh,bhwc->bowc', mh, x, precision=hi)
-  return jnp.einsum('pw,bowc->bopc', mw, y, precision=hi)
+  return _along_axis(_along_axis(x, mh, 1), mw, 2)
 
 
 def _output_size(in_hw: Sequence[int], size: Sequence[int] | None,

@@ -1,5 +1,7 @@
 """resize.py against torch.nn.functional.interpolate."""
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 import torch
@@ -22,6 +24,22 @@ def test_size_matches_torch(rng, mode, align_corners, in_hw, out_hw):
   got = np.asarray(resize.resize(x, out_hw, mode=mode, align_corners=align_corners))
   want = _torch(x, size=out_hw, mode=mode, align_corners=align_corners)
   np.testing.assert_allclose(got, want, atol=2e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize('mode,align_corners', [('bilinear', True), ('bilinear', False),
+                                                ('bicubic', False), ('nearest', False)])
+@pytest.mark.parametrize('in_hw,out_hw', [((9, 11), (32, 40)), ((37, 37), (18, 22))])
+def test_gradient_matches_torch(rng, mode, align_corners, in_hw, out_hw):
+  # The gradient is a hand-written rule (gathers with the transposed matrix's taps).
+  x = rng.standard_normal((2, *in_hw, 3)).astype(np.float32)
+  weight = rng.standard_normal((2, *out_hw, 3)).astype(np.float32)
+  kw = {} if mode == 'nearest' else {'align_corners': align_corners}
+  got = jax.grad(lambda v: jnp.sum(resize.resize(v, out_hw, mode=mode, **kw) * weight))(x)
+  t = torch.from_numpy(np.ascontiguousarray(x.transpose(0, 3, 1, 2))).requires_grad_()
+  out = F.interpolate(t, size=out_hw, mode=mode, **kw)
+  (out * torch.from_numpy(np.ascontiguousarray(weight.transpose(0, 3, 1, 2)))).sum().backward()
+  np.testing.assert_allclose(np.asarray(got), t.grad.numpy().transpose(0, 2, 3, 1),
+                             atol=1e-4, rtol=1e-5)
 
 
 def test_bicubic_scale_factor_rule_of_depth_anything(rng):

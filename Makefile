@@ -9,6 +9,7 @@ PY := $(VENV)/bin/python
 DEMO_DIR ?= runs/demo
 DATA_DIR ?= data/endoscope
 FOUNDATION_DATA ?= data/foundation
+FOUNDATION_POSE_DATA ?= data/foundation_pose
 FOUNDATION ?= endofast3r_jax/data/foundation
 SIZE := --height 128 --width 160
 
@@ -34,14 +35,19 @@ $(DATA_DIR)/synthetic.json: | $(VENV)/.installed
 $(FOUNDATION_DATA)/synthetic.json: | $(VENV)/.installed
 	$(PY) -m endofast3r_jax.data.synthetic --domain foundation --out $(FOUNDATION_DATA) $(SIZE)
 
+$(FOUNDATION_POSE_DATA)/synthetic.json: | $(VENV)/.installed
+	$(PY) -m endofast3r_jax.data.synthetic --domain foundation --out $(FOUNDATION_POSE_DATA) $(SIZE) \
+	  --sequences 80 --frames 24
+
 demo: install $(DATA_DIR)/synthetic.json
 	$(PY) train.py --config configs/demo.py --workdir $(DEMO_DIR) --config.data.root=$(DATA_DIR)
 	$(PY) eval.py --config configs/demo.py --checkpoint $(DEMO_DIR) --config.data.root=$(DATA_DIR) \
 	  --dav2_checkpoint $(FOUNDATION)/depth_anything_v2_mini.safetensors \
 	  --reloc3r_checkpoint $(FOUNDATION)/reloc3r_mini.safetensors
 
-foundation: install $(FOUNDATION_DATA)/synthetic.json
-	$(PY) -m endofast3r_jax.foundation --config configs/demo.py --data $(FOUNDATION_DATA) --out $(FOUNDATION)
+foundation: install $(FOUNDATION_DATA)/synthetic.json $(FOUNDATION_POSE_DATA)/synthetic.json
+	$(PY) -m endofast3r_jax.foundation --config configs/demo.py --data $(FOUNDATION_DATA) \
+	  --pose_data $(FOUNDATION_POSE_DATA) --out $(FOUNDATION)
 
 test: install-dev
 	$(PY) -m pytest -q -m "not slow"

@@ -15,7 +15,7 @@ that at reduced size (docs/training.md, "The embedded demo"):
    ``reloc3r_mini.safetensors`` in Reloc3r's ``.pth`` naming.
 
     python -m endofast3r_jax.foundation --config configs/demo.py --data data/foundation \\
-        --out endofast3r_jax/data/foundation
+        --pose_data data/foundation_pose --out endofast3r_jax/data/foundation
 """
 
 from __future__ import annotations
@@ -29,6 +29,7 @@ import sys
 import time
 from typing import Callable, Sequence
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -50,6 +51,8 @@ DEPTH_FILE = 'depth_anything_v2_mini.safetensors'
 POSE_FILE = 'reloc3r_mini.safetensors'
 RECORD_FILE = 'foundation.json'
 MAX_GAP = 10  # frames between the two views of a pose pair
+PATCH = 16  # Reloc3r's patch size
+CROP_SHIFT = 32  # pixels: the largest shift between the correspondence pretext's two crops
 # The median relative disparity that the exported depth model is scaled to (docs/training.md,
 # "The embedded demo"): where the Endo-FASt3r sigmoid that re-reads the head still responds.
 OUTPUT_MEDIAN = 1.2
@@ -58,10 +61,12 @@ CONSTANT_FORWARD = np.array([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 1], [0, 0, 0,
 
 @dataclasses.dataclass(frozen=True)
 class Sequence_:
-  """One rendered sequence: frames [N, H, W, 3] in [0, 1], depth [N, H, W] mm, poses [N, 4, 4]."""
+  """One rendered sequence: frames [N, H, W, 3] in [0, 1], depth [N, H, W] mm, poses [N, 4, 4],
+  K [3, 3] at the frames' size."""
   frames: np.ndarray
   depth: np.ndarray
   cam_to_world: np.ndarray
+  intrinsics: np.ndarray
 
 
 def load_sequences(root: str | pathlib.Path, role: str, height: int,
@@ -79,7 +84,9 @@ def load_sequences(root: str | pathlib.Path, role: str, height: int,
       frame, _ = images.load_frame(scared.image_path(root, folder, n), height, width)
       frames.append(frame)
       depths.append(synthetic.read_depth(root, line))
-    out.append(Sequence_(np.stack(frames), np.stack(depths), poses.astype(np.float64)))
+    k, _ = scared.intrinsics(height, width, np.load(synthetic.intrinsics_path(root, folder)))
+    out.append(Sequence_(np.stack(frames), np.stack(depths), poses.astype(np.float64),
+                         k.astype(np.float64)))
   return out
 
 
@@ -152,37 +159,70 @@ def depth_batch(data: list[Sequence_], batch: int,
           np.stack(ds).astype(np.float32))
 
 
+def token_flow(depth: np.ndarray, intrinsics: np.ndarray, pose: np.ndarray,
+               patch: int = PATCH) -> tuple[np.ndarray, np.ndarray]:
+  """Where each view-2 patch centre lands in view 1, in patches: (flow [N, 2] as (x, y), valid
+  [N]), row-major over the patch grid, N = (H / patch) * (W / patch).
+
+  ``depth`` [H, W] is view 2's GT depth (0 = invalid), each patch taken at the mean of its valid
+  pixels; ``pose`` T_{2->1}; pixel (x, y) has coordinates (x, y), as the renderer's.
+  """
+  height, width = depth.shape
+  rows, cols = height // patch, width // patch
+  blocks = depth[:rows * patch, :cols * patch].reshape(rows, patch, cols, patch)
+  count = (blocks > 0).sum((1, 3))
+  z = blocks.sum((1, 3)) / np.maximum(count, 1)
+  ys, xs = np.mgrid[0:rows, 0:cols] * patch + (patch - 1) / 2
+  pixels = np.stack([xs, ys, np.ones_like(xs)], -1).reshape(-1, 3)
+  points = (pixels @ np.linalg.inv(intrinsics).T) * z.reshape(-1, 1)
+  moved = points @ pose[:3, :3].T + pose[:3, 3]
+  projected = moved @ intrinsics.T
+  in_front = projected[:, 2] > 1e-6
+  landed = projected[:, :2] / np.where(in_front, projected[:, 2], 1.0)[:, None]
+  flow = (landed - pixels[:, :2]) / patch
+  return flow.astype(np.float32), (in_front & (count.reshape(-1) > 0)).astype(np.float32)
+
+
 def pose_batch(data: list[Sequence_], batch: int,
-               rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-  """(view1, view2 [B, H, W, 3] in [-1, 1], pose [B, 4, 4] mapping view-2 points into view 1).
+               rng: np.random.Generator) -> tuple[np.ndarray, ...]:
+  """(view1, view2 [B, H, W, 3] in [-1, 1], pose [B, 4, 4] mapping view-2 points into view 1,
+  token flow [B, N, 2] and its validity [B, N] (:func:`token_flow`)).
 
   View 2 is ``gap`` frames after view 1, 1 <= gap <= MAX_GAP: the temporal order in which the
   demo feeds Reloc3rX (``loss.pose_input_order='temporal'``) and the pose protocol scores pairs.
-  A flip mirrors both views and conjugates the pose.
+  A flip mirrors both views and conjugates the pose; the flow's grid mirrors and its x negates.
   """
-  v1, v2, poses = [], [], []
+  v1, v2, poses, flows, valids = [], [], [], [], []
   for _ in range(batch):
     seq = data[rng.integers(len(data))]
     gap = int(rng.integers(1, MAX_GAP + 1))
     a = int(rng.integers(len(seq.frames) - gap))
     b = a + gap
-    pose = (np.linalg.inv(seq.cam_to_world[a]) @ seq.cam_to_world[b]).astype(np.float32)
+    pose = np.linalg.inv(seq.cam_to_world[a]) @ seq.cam_to_world[b]
+    flow, valid = token_flow(seq.depth[b], seq.intrinsics, pose)
+    pose = pose.astype(np.float32)
     state = rng.bit_generator.state
     x1 = photometric(seq.frames[a], rng)
     rng.bit_generator.state = state  # the same lighting change for both views
     x2 = photometric(seq.frames[b], rng)
     if rng.random() < 0.5:
       x1, x2, pose = x1[:, ::-1], x2[:, ::-1], augment.flip_pose(pose)
+      grid = (x1.shape[0] // PATCH, x1.shape[1] // PATCH)
+      flow = flow.reshape(*grid, 2)[:, ::-1].reshape(-1, 2) * np.float32([-1, 1])
+      valid = valid.reshape(grid)[:, ::-1].reshape(-1)
     v1.append(x1)
     v2.append(x2)
     poses.append(pose)
+    flows.append(flow)
+    valids.append(valid)
   to_signed = lambda x: (2.0 * np.stack(x) - 1.0).astype(np.float32)
-  return to_signed(v1), to_signed(v2), np.stack(poses).astype(np.float32)
+  return (to_signed(v1), to_signed(v2), np.stack(poses).astype(np.float32), np.stack(flows),
+          np.stack(valids))
 
 
 # ---------------------------------------------------------------- training
 
-def _fit(loss_fn: Callable, params, batches: Callable[[np.random.Generator], tuple],
+def fit(loss_fn: Callable, params, batches: Callable[[np.random.Generator], tuple],
          steps: int, learning_rate: float, seed: int, log: Callable[[str], None],
          name: str):
   """Adam with a cosine decay (warm-up 5 %), gradient clipping 1.0; returns the params."""
@@ -240,7 +280,7 @@ def train_depth(model, data, val, *, steps: int, batch: int, learning_rate: floa
     disp = depth_anything.postprocess_relative_depth(disp, depth.shape[1:3])
     return scale_invariant_disparity_loss(disp, depth)
 
-  params = _fit(loss_fn, params, lambda rng: depth_batch(data, batch, rng), steps,
+  params = fit(loss_fn, params, lambda rng: depth_batch(data, batch, rng), steps,
                 learning_rate, seed, log, 'depth')
   params = fix_output_scale(model, params, data)
   return params, evaluate_depth(model, params, val)
@@ -279,17 +319,76 @@ def evaluate_depth(model, params, val: list[Sequence_]) -> dict:
   return {'abs_rel': float(metrics['abs_rel']), 'frames': len(gts)}
 
 
-def train_pose(model, data, val, *, steps: int, batch: int, learning_rate: float, seed: int,
+class FlowPretext(nn.Module):
+  """The Reloc3r and a linear probe on view 2's last decoder tokens that regresses each token's
+  flow into view 1 (:func:`token_flow`): DUSt3R-style dense supervision, which Reloc3r inherits
+  from its DUSt3R initialisation and a pose loss alone does not give (docs/training.md, "The
+  embedded demo"). Only ``net`` is exported."""
+  net: reloc3r.Reloc3r
+
+  @nn.compact
+  def __call__(self, view1: jnp.ndarray, view2: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+    out = self.net(view1, view2)
+    return out['pose'], nn.Dense(2, name='flow_probe')(out['tokens'][1])
+
+
+def flow_loss(pred: jnp.ndarray, flow: jnp.ndarray, valid: jnp.ndarray) -> jnp.ndarray:
+  """Mean L1 of the token flow (patches) over the valid tokens."""
+  error = jnp.abs(pred - flow).sum(-1) * valid
+  return error.sum() / jnp.maximum(valid.sum(), 1.0)
+
+
+def crop_shift_batch(data: list[Sequence_], batch: int,
+                     rng: np.random.Generator) -> tuple[np.ndarray, ...]:
+  """The correspondence pretext: (view1, view2 [B, H, W - CROP_SHIFT, 3] in [-1, 1], token flow
+  [B, N, 2], valid [B, N]).
+
+  Both views are crops of one frame (one lighting change), view 2's ``s`` pixels right of view
+  1's, |s| <= CROP_SHIFT, so every view-2 token lands s / PATCH patches right in view 1. Nothing
+  in one view tells ``s``: only a network that compares the two can.
+  """
+  width = data[0].frames.shape[2] - CROP_SHIFT
+  v1, v2, shifts = [], [], []
+  for _ in range(batch):
+    seq = data[rng.integers(len(data))]
+    frame = photometric(seq.frames[rng.integers(len(seq.frames))], rng)
+    o1, o2 = (int(o) for o in rng.integers(0, CROP_SHIFT + 1, 2))
+    v1.append(frame[:, o1:o1 + width])
+    v2.append(frame[:, o2:o2 + width])
+    shifts.append((o2 - o1) / PATCH)
+  tokens = (frame.shape[0] // PATCH) * (width // PATCH)
+  flow = np.zeros((batch, tokens, 2), np.float32)
+  flow[..., 0] = np.asarray(shifts, np.float32)[:, None]
+  to_signed = lambda x: (2.0 * np.stack(x) - 1.0).astype(np.float32)
+  return to_signed(v1), to_signed(v2), flow, np.ones((batch, tokens), np.float32)
+
+
+def train_pose(model, data, val, *, correspondence_steps: int, steps: int, batch: int,
+               learning_rate: float, seed: int,
                log: Callable[[str], None]) -> tuple[dict, dict]:
+  """Two stages through :class:`FlowPretext`; returns the Reloc3r's params only.
+
+  1. ``correspondence_steps`` of the token-flow loss on :func:`crop_shift_batch` (what CroCo's
+     cross-view pretraining gives the real Reloc3r: a network that compares its two views);
+  2. ``steps`` of the pose loss + the token-flow loss on :func:`pose_batch` pairs.
+  """
   height, width = data[0].frames.shape[1:3]
   dummy = jnp.zeros((1, height, width, 3))
-  params = model.init(jax.random.key(seed), dummy, dummy)['params']
+  pretext = FlowPretext(model)
+  params = pretext.init(jax.random.key(seed), dummy, dummy)['params']
 
-  def loss_fn(params, v1, v2, pose):
-    return pose_loss(model.apply({'params': params}, v1, v2)['pose'], pose)
+  def correspondence_loss(params, v1, v2, flow, valid):
+    return flow_loss(pretext.apply({'params': params}, v1, v2)[1], flow, valid)
 
-  params = _fit(loss_fn, params, lambda rng: pose_batch(data, batch, rng), steps,
-                learning_rate, seed, log, 'pose')
+  def pair_loss(params, v1, v2, pose, flow, valid):
+    pred_pose, pred_flow = pretext.apply({'params': params}, v1, v2)
+    return pose_loss(pred_pose, pose) + flow_loss(pred_flow, flow, valid)
+
+  if correspondence_steps:
+    params = fit(correspondence_loss, params, lambda rng: crop_shift_batch(data, batch, rng),
+                 correspondence_steps, learning_rate, seed, log, 'correspondence')
+  params = fit(pair_loss, params, lambda rng: pose_batch(data, batch, rng), steps,
+               learning_rate, seed, log, 'pose')['net']
   return params, evaluate_pose(model, params, val)
 
 
@@ -351,10 +450,16 @@ def main(argv: Sequence[str] | None = None) -> None:
   parser.add_argument('--config', default='configs/demo.py',
                       help='config whose model sizes to use (configs/demo.py)')
   parser.add_argument('--data', required=True, help='synthetic set rendered with --domain '
-                      'foundation')
+                      'foundation, for the depth model (and the pose model without --pose_data)')
+  parser.add_argument('--pose_data', default=None,
+                      help='the pose model\'s set (default: --data); the pose needs many scenes '
+                      '(docs/training.md, "How the pose foundation model came to read the '
+                      'motion")')
   parser.add_argument('--out', required=True, help='folder for the two .safetensors files')
   parser.add_argument('--depth_steps', type=int, default=1200)
   parser.add_argument('--pose_steps', type=int, default=1500)
+  parser.add_argument('--correspondence_steps', type=int, default=2000,
+                      help='pose pretraining stage 1, the two-crop correspondence pretext')
   parser.add_argument('--batch_size', type=int, default=8)
   parser.add_argument('--learning_rate', type=float, default=3e-4)
   parser.add_argument('--seed', type=int, default=0)
@@ -365,27 +470,35 @@ def main(argv: Sequence[str] | None = None) -> None:
   height, width = int(config.data.height), int(config.data.width)
   out = pathlib.Path(args.out)
   out.mkdir(parents=True, exist_ok=True)
-  train = load_sequences(args.data, 'train', height, width)
-  val = load_sequences(args.data, 'val', height, width)
-  print(f'{args.data}: {len(train)} train and {len(val)} val sequences at {height}x{width}')
+
+  def sets(root: str) -> tuple[list[Sequence_], list[Sequence_]]:
+    train = load_sequences(root, 'train', height, width)
+    val = load_sequences(root, 'val', height, width)
+    print(f'{root}: {len(train)} train and {len(val)} val sequences at {height}x{width}')
+    return train, val
+
   record_path = out / RECORD_FILE
   record = json.loads(record_path.read_text()) if record_path.is_file() else {}
   common = dict(batch=args.batch_size, learning_rate=args.learning_rate, seed=args.seed,
                 log=print)
-  source = {'data': str(args.data), 'config': args.config, 'batch_size': args.batch_size,
+  source = {'config': args.config, 'batch_size': args.batch_size,
             'learning_rate': args.learning_rate, 'seed': args.seed}
   if args.only in (None, 'depth'):
     model = depth_network(config.model.depth)
-    params, metrics = train_depth(model, train, val, steps=args.depth_steps, **common)
+    params, metrics = train_depth(model, *sets(args.data), steps=args.depth_steps, **common)
     write_safetensors(out / DEPTH_FILE, da_weights.depth_anything_state_dict(params), metrics)
-    record['depth'] = {**source, 'steps': args.depth_steps, 'output_median': OUTPUT_MEDIAN,
-                       'val': metrics}
+    record['depth'] = {'data': str(args.data), **source, 'steps': args.depth_steps,
+                       'output_median': OUTPUT_MEDIAN, 'val': metrics}
     print(f'wrote {out / DEPTH_FILE}: val {metrics}')
   if args.only in (None, 'pose'):
     model = pose_network(config.model.pose)
-    params, metrics = train_pose(model, train, val, steps=args.pose_steps, **common)
+    pose_data = args.pose_data or args.data
+    params, metrics = train_pose(model, *sets(pose_data), steps=args.pose_steps,
+                                 correspondence_steps=args.correspondence_steps, **common)
     write_safetensors(out / POSE_FILE, reloc3r_weights.reloc3r_state_dict(params), metrics)
-    record['pose'] = {**source, 'steps': args.pose_steps, 'val': metrics}
+    record['pose'] = {'data': str(pose_data), **source,
+                      'correspondence_steps': args.correspondence_steps,
+                      'steps': args.pose_steps, 'val': metrics}
     print(f'wrote {out / POSE_FILE}: val {metrics}')
   record_path.write_text(json.dumps(record, indent=2))
 

@@ -116,6 +116,7 @@ def test_pose_loss_matches_numpy_and_is_zero_at_the_ground_truth(rng):
 # ---------------------------------------------------------------- batches
 
 H, W, FRAMES = 4, 6, 14
+K = np.array([[W, 0.0, W / 2], [0.0, H, H / 2], [0.0, 0.0, 1.0]])
 
 
 def _labelled_sequences(rng, count=2):
@@ -128,7 +129,7 @@ def _labelled_sequences(rng, count=2):
     depth = (1.0 + s * FRAMES + np.arange(FRAMES))[:, None, None] + np.linspace(0, 0.5, W)
     seqs.append(foundation.Sequence_(
         frames.astype(np.float32), np.broadcast_to(depth, (FRAMES, H, W)).copy(),
-        _random_poses(rng, FRAMES)))
+        _random_poses(rng, FRAMES), K))
   return seqs
 
 
@@ -171,7 +172,7 @@ def test_depth_batch_changes_the_lighting(rng):
 def test_pose_batch_pairs_frames_in_temporal_order_with_their_relative_pose(rng, monkeypatch):
   seqs = _labelled_sequences(rng)
   monkeypatch.setattr(foundation, 'photometric', lambda image, rng: image)
-  v1, v2, poses = foundation.pose_batch(seqs, 48, np.random.default_rng(3))
+  v1, v2, poses, _, _ = foundation.pose_batch(seqs, 48, np.random.default_rng(3))
   assert v1.shape == v2.shape == (48, H, W, 3) and poses.shape == (48, 4, 4)
   gaps, flips = set(), []
   for a_img, b_img, pose in zip(v1, v2, poses):
@@ -186,6 +187,112 @@ def test_pose_batch_pairs_frames_in_temporal_order_with_their_relative_pose(rng,
     gaps.add(b - a)
     flips.append(flip_a)
   assert len(gaps) > 3 and 0 < sum(flips) < len(flips)
+
+
+def test_token_flow_is_where_each_patch_centre_lands_in_view_1(rng):
+  """Against a per-token transcription: back-project the patch centre at its mean valid depth,
+  move it by T_{2->1}, project; invalid depth and points behind view 1 are masked."""
+  height, width, patch = 32, 48, 16
+  k = np.array([[50.0, 0.0, 24.0], [0.0, 45.0, 16.0], [0.0, 0.0, 1.0]])
+  depth = rng.uniform(20.0, 60.0, (height, width))
+  depth[:16, :16] = 0.0  # token 0: no valid pixel
+  depth[16:, 32:] = 0.5  # token 5: so near that a backward step puts it behind view 1
+  pose = np.eye(4)
+  pose[:3, :3] = Rotation.from_rotvec([0.02, -0.03, 0.01]).as_matrix()
+  pose[:3, 3] = [1.0, -0.5, -2.0]
+  flow, valid = foundation.token_flow(depth, k, pose)
+  assert flow.shape == (6, 2) and valid.shape == (6,)
+  for token in range(6):
+    i, j = divmod(token, 3)
+    block = depth[i * patch:(i + 1) * patch, j * patch:(j + 1) * patch]
+    u, v = j * patch + 7.5, i * patch + 7.5
+    if not (block > 0).any():
+      assert valid[token] == 0
+      continue
+    z = block[block > 0].mean()
+    point = pose[:3, :3] @ (z * np.array([(u - 24.0) / 50.0, (v - 16.0) / 45.0, 1.0])) + pose[:3, 3]
+    if point[2] <= 0:
+      assert valid[token] == 0
+      continue
+    assert valid[token] == 1
+    landed = (50.0 * point[0] / point[2] + 24.0, 45.0 * point[1] / point[2] + 16.0)
+    np.testing.assert_allclose(flow[token], [(landed[0] - u) / patch, (landed[1] - v) / patch],
+                               rtol=1e-5, atol=1e-5)
+  assert valid[0] == 0 and valid[5] == 0 and valid.sum() == 4
+
+
+def test_pose_batch_flow_mirrors_with_the_views(rng, monkeypatch):
+  """A flipped sample's token flow is the unflipped flow with the grid mirrored and x negated."""
+  height, width = 32, 48
+  k = np.array([[50.0, 0.0, 24.0], [0.0, 45.0, 16.0], [0.0, 0.0, 1.0]])
+  frames = rng.uniform(0.0, 1.0, (FRAMES, height, width, 3)).astype(np.float32)
+  depth = rng.uniform(20.0, 60.0, (FRAMES, height, width)).astype(np.float32)
+  seq = foundation.Sequence_(frames, depth, _random_poses(rng, FRAMES), k)
+  monkeypatch.setattr(foundation, 'photometric', lambda image, rng: image)
+  v1, v2, poses, flows, valids = foundation.pose_batch([seq], 24, np.random.default_rng(5))
+  assert flows.shape == (24, 6, 2) and valids.shape == (24, 6)
+  flipped = 0
+  for view2, flow, valid in zip(v2, flows, valids):
+    image = (view2 + 1.0) / 2.0
+    matches = [(n, False) for n in range(FRAMES) if np.allclose(image, frames[n], atol=1e-6)]
+    matches += [(n, True) for n in range(FRAMES) if np.allclose(image, frames[n][:, ::-1], atol=1e-6)]
+    (n, flip), = matches
+    candidates = []
+    for a in range(max(0, n - foundation.MAX_GAP), n):
+      want, want_valid = foundation.token_flow(depth[n], k, np.linalg.inv(seq.cam_to_world[a]) @ seq.cam_to_world[n])
+      if flip:
+        want = want.reshape(2, 3, 2)[:, ::-1].reshape(-1, 2) * [-1.0, 1.0]
+        want_valid = want_valid.reshape(2, 3)[:, ::-1].reshape(-1)
+      candidates.append(np.allclose(flow, want, atol=1e-5) and np.array_equal(valid, want_valid))
+    assert any(candidates)
+    flipped += flip
+  assert 0 < flipped < 24
+
+
+def test_crop_shift_batch_flow_is_the_shift_between_its_two_crops(rng, monkeypatch):
+  """View 2 at column x is view 1 at column x + s, and every token's flow is (s / 16, 0)."""
+  frames = rng.uniform(0.0, 1.0, (FRAMES, 16, 80, 3)).astype(np.float32)
+  seq = foundation.Sequence_(frames, np.ones(frames.shape[:3]), _random_poses(rng, FRAMES), K)
+  monkeypatch.setattr(foundation, 'photometric', lambda image, rng: image)
+  v1, v2, flow, valid = foundation.crop_shift_batch([seq], 32, np.random.default_rng(6))
+  width = 80 - foundation.CROP_SHIFT
+  assert v1.shape == v2.shape == (32, 16, width, 3) and flow.shape == (32, width // 16, 2)
+  assert np.all(valid == 1) and np.all(flow[..., 1] == 0)
+  shifts = set()
+  for a, b, f in zip(v1, v2, flow):
+    s = int(round(f[0, 0] * 16))
+    assert np.all(f[:, 0] == f[0, 0]) and abs(s) <= foundation.CROP_SHIFT
+    overlap = width - abs(s)
+    if s >= 0:
+      np.testing.assert_array_equal(b[:, :overlap], a[:, s:])
+    else:
+      np.testing.assert_array_equal(b[:, -s:], a[:, :overlap])
+    shifts.add(s)
+  assert len(shifts) > 10
+
+
+def test_train_pose_runs_both_stages_and_returns_the_reloc3r_params_only(rng):
+  """The flow probe is pretraining scaffolding: the result has the plain Reloc3r's tree (which
+  the .pth naming exports); stage 1 runs (its steps change the result, all else equal)."""
+  model = reloc3r.Reloc3r(enc_width=32, enc_depth=1, enc_heads=2, dec_width=32, dec_depth=1,
+                          dec_heads=2, head='reloc3r', head_width=16)
+  frames = rng.uniform(0.0, 1.0, (FRAMES, 32, 64, 3)).astype(np.float32)
+  depth = rng.uniform(20.0, 60.0, (FRAMES, 32, 64)).astype(np.float32)
+  k = np.array([[60.0, 0.0, 32.0], [0.0, 60.0, 16.0], [0.0, 0.0, 1.0]])
+  seq = foundation.Sequence_(frames, depth, _random_poses(rng, FRAMES), k)
+  dummy = jnp.zeros((1, 32, 64, 3))
+  init = model.init(jax.random.key(0), dummy, dummy)['params']
+  trained = {}
+  for stage1 in (0, 2):
+    params, metrics = foundation.train_pose(model, [seq], [seq], correspondence_steps=stage1,
+                                            steps=2, batch=2, learning_rate=1e-3, seed=0,
+                                            log=lambda _: None)
+    assert jax.tree_util.tree_structure(params) == jax.tree_util.tree_structure(init)
+    assert set(metrics) >= {'translation_deg_median', 'swap_consistency_cosine_median'}
+    reloc3r_weights.reloc3r_state_dict(params)
+    trained[stage1] = traverse_util.flatten_dict(params, sep='/')
+  encoder = [p for p in trained[0] if p.startswith('enc_blocks_0/')]
+  assert any(not np.allclose(trained[2][p], trained[0][p]) for p in encoder)
 
 
 class _IndexReadingPose:
@@ -212,7 +319,8 @@ def test_evaluate_pose_scores_direction_rotation_and_order_consistency(rng, read
   poses[:, :3, :3] = Rotation.from_rotvec(np.outer(np.arange(FRAMES), [0.0, 0.01, 0.0])).as_matrix()
   poses[:, :3, 3] = np.cumsum(rng.normal([0.2, 0.0, 1.0], 0.2, (FRAMES, 3)), axis=0)
   frames = np.broadcast_to((np.arange(FRAMES) / 100.0)[:, None, None, None], (FRAMES, H, W, 3))
-  seq = foundation.Sequence_(frames.astype(np.float32), np.ones((FRAMES, H, W), np.float32), poses)
+  seq = foundation.Sequence_(frames.astype(np.float32), np.ones((FRAMES, H, W), np.float32), poses,
+                             K)
   metrics = foundation.evaluate_pose(_IndexReadingPose(poses, reads_motion), {}, [seq])
   gt = np.linalg.inv(poses[:-1]) @ poses[1:]
   forward = np.median(foundation.translation_error_deg(
@@ -241,8 +349,8 @@ def test_pose_batch_gives_both_views_the_same_lighting_change(rng):
   photometric change is."""
   image = rng.uniform(0.05, 0.95, (H, W, 3)).astype(np.float32)
   seq = foundation.Sequence_(np.broadcast_to(image, (FRAMES, H, W, 3)),
-                             np.ones((FRAMES, H, W), np.float32), _random_poses(rng, FRAMES))
-  v1, v2, _ = foundation.pose_batch([seq], 8, np.random.default_rng(4))
+                             np.ones((FRAMES, H, W), np.float32), _random_poses(rng, FRAMES), K)
+  v1, v2, *_ = foundation.pose_batch([seq], 8, np.random.default_rng(4))
   np.testing.assert_array_equal(v1, v2)
   changed = (v1 + 1.0) / 2.0
   for view in changed:
@@ -261,7 +369,8 @@ def test_fixed_output_scale_scales_only_the_last_conv_and_keeps_the_zero_shot_de
   cfg.features, cfg.out_channels, cfg.out_indices = 8, (8, 8, 16, 16), (0, 1, 1, 1)
   model = foundation.depth_network(cfg)
   frames = rng.uniform(0.0, 1.0, (10, 28, 42, 3)).astype(np.float32)
-  data = [foundation.Sequence_(frames, np.ones(frames.shape[:3], np.float32), np.eye(4)[None])]
+  data = [foundation.Sequence_(frames, np.ones(frames.shape[:3], np.float32), np.eye(4)[None],
+                               K)]
   params = jax.jit(model.init)(jax.random.PRNGKey(0), jnp.zeros((1, 28, 42, 3)))['params']
   params = jax.tree_util.tree_map(lambda x: x + 0.05 * rng.normal(size=x.shape), params)
   params['head']['conv3']['bias'] = jnp.abs(params['head']['conv3']['bias']) + 0.5
@@ -440,7 +549,7 @@ def test_pose_by_gap_tells_a_motion_reader_from_an_order_blind_model(rng):
   poses[:, :3, :3] = Rotation.from_rotvec(np.outer(np.arange(FRAMES), [0.0, 0.02, 0.0])).as_matrix()
   poses[:, :3, 3] = np.cumsum(rng.normal([0.4, 0.0, 1.0], 0.2, (FRAMES, 3)), axis=0)
   frames = np.broadcast_to((np.arange(FRAMES) / 100.0)[:, None, None, None], (FRAMES, H, W, 3))
-  seq = foundation.Sequence_(frames, np.ones((FRAMES, H, W)), poses)
+  seq = foundation.Sequence_(frames, np.ones((FRAMES, H, W)), poses, K)
   index = lambda views: np.round(views[:, 0, 0, 0] * 100.0).astype(int)
   reader = lambda a, b: np.linalg.inv(poses[index(a)]) @ poses[index(b)]
   blind = lambda a, b: np.broadcast_to(foundation.CONSTANT_FORWARD, (len(a), 4, 4))

@@ -8,8 +8,9 @@ that at reduced size (docs/training.md, "The embedded demo"):
    domain (other textures, lighting and fields of view than the endoscope domain);
 2. this module trains, with the ground truth, a small Depth Anything V2 (``relative`` head,
    scale-invariant disparity loss, ImageNet-normalised input as DA V2's own
-   preprocessing) and a small Reloc3r (its 9-D + SVD head, rotation and translation-direction
-   losses, images in [-1, 1]) of ``configs/demo.py``'s sizes;
+   preprocessing) and a small Reloc3r (its 9-D + SVD head, images in [-1, 1]; a two-crop
+   correspondence pretext, then rotation and translation-direction losses on pairs, both with a
+   dense token-flow target through :class:`FlowPretext`) of ``configs/demo.py``'s sizes;
 3. it writes them in the official formats, read back by the same importers as the real
    weights: ``depth_anything_v2_mini.safetensors`` in the HF hub naming and
    ``reloc3r_mini.safetensors`` in Reloc3r's ``.pth`` naming.

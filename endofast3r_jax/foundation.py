@@ -323,8 +323,8 @@ def evaluate_depth(model, params, val: list[Sequence_]) -> dict:
 class FlowPretext(nn.Module):
   """The Reloc3r and a linear probe on view 2's last decoder tokens that regresses each token's
   flow into view 1 (:func:`token_flow`): DUSt3R-style dense supervision, which Reloc3r inherits
-  from its DUSt3R initialisation and a pose loss alone does not give (docs/training.md, "The
-  embedded demo"). Only ``net`` is exported."""
+  from its DUSt3R initialisation and a pose loss alone does not give (docs/training.md, "How the
+  pose foundation model came to read the motion"). Only ``net`` is exported."""
   net: reloc3r.Reloc3r
 
   @nn.compact
@@ -348,7 +348,7 @@ def crop_shift_batch(data: list[Sequence_], batch: int,
   1's, |s| <= CROP_SHIFT, so every view-2 token lands s / PATCH patches right in view 1. Nothing
   in one view tells ``s``: only a network that compares the two can.
   """
-  width = data[0].frames.shape[2] - CROP_SHIFT
+  height, width = data[0].frames.shape[1], data[0].frames.shape[2] - CROP_SHIFT
   v1, v2, shifts = [], [], []
   for _ in range(batch):
     seq = data[rng.integers(len(data))]
@@ -357,7 +357,7 @@ def crop_shift_batch(data: list[Sequence_], batch: int,
     v1.append(frame[:, o1:o1 + width])
     v2.append(frame[:, o2:o2 + width])
     shifts.append((o2 - o1) / PATCH)
-  tokens = (frame.shape[0] // PATCH) * (width // PATCH)
+  tokens = (height // PATCH) * (width // PATCH)
   flow = np.zeros((batch, tokens, 2), np.float32)
   flow[..., 0] = np.asarray(shifts, np.float32)[:, None]
   to_signed = lambda x: (2.0 * np.stack(x) - 1.0).astype(np.float32)

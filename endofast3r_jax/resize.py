@@ -90,7 +90,8 @@ def _gather_taps(x: jnp.ndarray, indices: np.ndarray, weights: np.ndarray,
   shape[axis] = len(indices)
   out = None
   for t in range(indices.shape[1]):
-    term = jnp.take(x, indices[:, t], axis=axis) * jnp.asarray(weights[:, t], x.dtype).reshape(shape)
+    weight = jnp.asarray(weights[:, t], x.dtype).reshape(shape)
+    term = jnp.take(x, indices[:, t], axis=axis) * weight
     out = term if out is None else out + term
   return out
 

@@ -235,11 +235,13 @@ def test_pose_batch_flow_mirrors_with_the_views(rng, monkeypatch):
   for view2, flow, valid in zip(v2, flows, valids):
     image = (view2 + 1.0) / 2.0
     matches = [(n, False) for n in range(FRAMES) if np.allclose(image, frames[n], atol=1e-6)]
-    matches += [(n, True) for n in range(FRAMES) if np.allclose(image, frames[n][:, ::-1], atol=1e-6)]
+    matches += [(n, True) for n in range(FRAMES)
+                if np.allclose(image, frames[n][:, ::-1], atol=1e-6)]
     (n, flip), = matches
     candidates = []
     for a in range(max(0, n - foundation.MAX_GAP), n):
-      want, want_valid = foundation.token_flow(depth[n], k, np.linalg.inv(seq.cam_to_world[a]) @ seq.cam_to_world[n])
+      pose = np.linalg.inv(seq.cam_to_world[a]) @ seq.cam_to_world[n]
+      want, want_valid = foundation.token_flow(depth[n], k, pose)
       if flip:
         want = want.reshape(2, 3, 2)[:, ::-1].reshape(-1, 2) * [-1.0, 1.0]
         want_valid = want_valid.reshape(2, 3)[:, ::-1].reshape(-1)

@@ -1,6 +1,6 @@
 r"""Can the demo's Reloc3r learn, from random weights, to compare two views at all?
 
-    python tools/pose_shift_probe.py --data data/foundation [--steps 2000] [--dense]
+    python tools/pose_shift_probe.py --data data/foundation_pose [--steps 2000] [--dense]
 
 The easiest two-view task there is: ``foundation.crop_shift_batch``'s two horizontal crops of
 one frame, view 2's ``s`` pixels right of view 1's (|s| <= 32), with the target pose a pure
@@ -43,7 +43,8 @@ def main() -> None:
                       'endofast3r_jax.data.synthetic --domain foundation)')
   parser.add_argument('--config', default='configs/demo.py', help='whose Reloc3r sizes to use')
   parser.add_argument('--steps', type=int, default=2000)
-  parser.add_argument('--dense', action='store_true', help='train the token-flow probe instead of the pose')
+  parser.add_argument('--dense', action='store_true',
+                      help='train the token-flow probe instead of the pose')
   parser.add_argument('--seed', type=int, default=0)
   args = parser.parse_args()
   config = foundation.load_config(args.config)
@@ -75,8 +76,9 @@ def main() -> None:
   pred, pred_flow = jax.jit(lambda a, b: probe.apply({'params': params}, a, b))(view1, view2)
   if args.dense:
     probe_error = np.abs(np.asarray(pred_flow)[..., 0].mean(1) - flow[:, 0, 0])
+    no_shift = np.median(np.abs(flow[:, 0, 0]))
     print(f'val ({len(pose)} crop pairs): flow probe median |error| '
-          f'{np.median(probe_error):.3f} patches (no shift: {np.median(np.abs(flow[:, 0, 0])):.3f})')
+          f'{np.median(probe_error):.3f} patches (no shift: {no_shift:.3f})')
     return
   error = foundation.translation_error_deg(np.asarray(pred), pose)
   constant = foundation.translation_error_deg(

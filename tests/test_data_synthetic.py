@@ -1,13 +1,16 @@
 """The synthetic set: determinism, layout, and geometric consistency of frames, depth and poses."""
 
 import json
+import pathlib
+import sys
 
 import cv2
 import ml_collections
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
-from endofast3r_jax import geometry, losses
+from endofast3r_jax import foundation, geometry, losses
 from endofast3r_jax.data import scared, splits, synthetic
 from endofast3r_jax.data.errors import DataError
 from endofast3r_jax.evaluation import depth_metrics
@@ -264,3 +267,38 @@ def test_a_set_from_another_generator_version_or_domain_is_refused(root, tmp_pat
   config.synthetic.domain = 'foundation'
   with pytest.raises(DataError, match="holds the 'endoscope' domain"):
     synthetic.ensure(config)
+
+
+def _objective_landscape():
+  sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / 'tools'))
+  import objective_landscape  # pylint: disable=g-import-not-at-top
+  return objective_landscape
+
+
+def test_objective_landscape_perturbs_the_pose_by_the_angles_asked():
+  tool = _objective_landscape()
+  rng = np.random.default_rng(0)
+  poses = np.tile(np.eye(4, dtype=np.float32), (5, 1, 1))
+  poses[:, :3, :3] = Rotation.from_rotvec(rng.normal(0, 0.05, (5, 3))).as_matrix()
+  poses[:, :3, 3] = rng.normal([0, 0, 1], 0.3, (5, 3))
+  out = tool.perturbed(poses, 10.0, 0.5, np.random.default_rng(1))
+  t, u = poses[:, :3, 3], out[:, :3, 3]
+  np.testing.assert_allclose(np.linalg.norm(u, axis=1), np.linalg.norm(t, axis=1), rtol=1e-5)
+  cos = (t * u).sum(1) / np.linalg.norm(t, axis=1) / np.linalg.norm(u, axis=1)
+  np.testing.assert_allclose(np.degrees(np.arccos(cos)), 10.0, atol=1e-3)
+  turn = Rotation.from_matrix(out[:, :3, :3] @ np.swapaxes(poses[:, :3, :3], 1, 2))
+  np.testing.assert_allclose(np.degrees(turn.magnitude()), 0.5, atol=1e-3)
+
+
+def test_objective_landscape_is_lowest_at_the_gt_shape_and_flattens_with_pose_error(root):
+  """With the GT pose the photometric term is lowest at slope 1 and scale 1; a 20-degree
+  direction error raises it and shrinks the flattened map's extra cost."""
+  tool = _objective_landscape()
+  data = tool.pairs(foundation.load_sequences(root, 'train', 256, 320), 2)
+  right = tool.landscape(data, data['pose'])
+  assert np.unravel_index(right.argmin(), right.shape) == (tool.SLOPES.index(1.0),
+                                                           tool.SCALES.index(1.0))
+  wrong = tool.landscape(data, tool.perturbed(data['pose'], 20.0, 0.0, np.random.default_rng(0)))
+  gap = lambda table: table[tool.SLOPES.index(0.7)].min() / table[tool.SLOPES.index(1.0)].min()
+  assert wrong.min() > 2 * right.min()
+  assert gap(wrong) < gap(right)

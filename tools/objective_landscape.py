@@ -75,22 +75,21 @@ def perturbed(poses: np.ndarray, direction_deg: float, rotation_deg: float,
   return out
 
 
+@jax.jit
+def _photometric(source: jnp.ndarray, target: jnp.ndarray, depth: jnp.ndarray, k: jnp.ndarray,
+                 poses: jnp.ndarray, slope: jnp.ndarray, scale: jnp.ndarray) -> jnp.ndarray:
+  """The photometric term with each depth map reshaped to scale * m * (depth / m) ** slope."""
+  median = jnp.median(depth.reshape(len(depth), -1), axis=1)[:, None, None]
+  reshaped = scale * median * (depth / median) ** slope
+  warped = geometry.warp_by_depth(source, reshaped[..., None], k, jnp.linalg.inv(k), poses)
+  return losses.reprojection_loss(warped, target, jnp.ones(target.shape[:3] + (1,)))
+
+
 def landscape(data: dict[str, np.ndarray], poses: np.ndarray) -> np.ndarray:
   """[slopes, scales] photometric term of the reshaped GT depths under ``poses``."""
-  target, source = jnp.asarray(data['target']), jnp.asarray(data['source'])
-  k = jnp.asarray(data['K'])
-  k_inv = jnp.linalg.inv(k)
-  ones = jnp.ones(target.shape[:3] + (1,))
-  depth = jnp.asarray(data['depth'])
-  median = jnp.median(depth.reshape(len(depth), -1), axis=1)[:, None, None]
-
-  @jax.jit
-  def score(slope, scale):
-    reshaped = scale * median * (depth / median) ** slope
-    warped = geometry.warp_by_depth(source, reshaped[..., None], k, k_inv, jnp.asarray(poses))
-    return losses.reprojection_loss(warped, target, ones)
-
-  return np.array([[float(score(p, s)) for s in SCALES] for p in SLOPES])
+  arrays = [jnp.asarray(data[name]) for name in ('source', 'target', 'depth', 'K')]
+  return np.array([[float(_photometric(*arrays, jnp.asarray(poses), p, s)) for s in SCALES]
+                   for p in SLOPES])
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -184,6 +184,11 @@ def token_flow(depth: np.ndarray, intrinsics: np.ndarray, pose: np.ndarray,
   return flow.astype(np.float32), (in_front & (count.reshape(-1) > 0)).astype(np.float32)
 
 
+def _to_signed(images: list[np.ndarray]) -> np.ndarray:
+  """[0, 1] images stacked and mapped to Reloc3r's [-1, 1] input."""
+  return (2.0 * np.stack(images) - 1.0).astype(np.float32)
+
+
 def pose_batch(data: list[Sequence_], batch: int,
                rng: np.random.Generator) -> tuple[np.ndarray, ...]:
   """(view1, view2 [B, H, W, 3] in [-1, 1], pose [B, 4, 4] mapping view-2 points into view 1,
@@ -216,8 +221,7 @@ def pose_batch(data: list[Sequence_], batch: int,
     poses.append(pose)
     flows.append(flow)
     valids.append(valid)
-  to_signed = lambda x: (2.0 * np.stack(x) - 1.0).astype(np.float32)
-  return (to_signed(v1), to_signed(v2), np.stack(poses).astype(np.float32), np.stack(flows),
+  return (_to_signed(v1), _to_signed(v2), np.stack(poses).astype(np.float32), np.stack(flows),
           np.stack(valids))
 
 
@@ -360,8 +364,7 @@ def crop_shift_batch(data: list[Sequence_], batch: int,
   tokens = (height // PATCH) * (width // PATCH)
   flow = np.zeros((batch, tokens, 2), np.float32)
   flow[..., 0] = np.asarray(shifts, np.float32)[:, None]
-  to_signed = lambda x: (2.0 * np.stack(x) - 1.0).astype(np.float32)
-  return to_signed(v1), to_signed(v2), flow, np.ones((batch, tokens), np.float32)
+  return _to_signed(v1), _to_signed(v2), flow, np.ones((batch, tokens), np.float32)
 
 
 def train_pose(model, data, val, *, correspondence_steps: int, steps: int, batch: int,

@@ -22,7 +22,6 @@ pose error. docs/training.md ("What the demo does not show yet") quotes its outp
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 
@@ -36,6 +35,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from endofast3r_jax import foundation  # pylint: disable=wrong-import-position
 from endofast3r_jax import geometry  # pylint: disable=wrong-import-position
 from endofast3r_jax import losses  # pylint: disable=wrong-import-position
+from endofast3r_jax.data import synthetic  # pylint: disable=wrong-import-position
 
 SLOPES = (0.4, 0.55, 0.7, 0.85, 1.0, 1.15)
 SCALES = (0.7, 0.85, 1.0, 1.2, 1.4)
@@ -102,7 +102,9 @@ def main(argv: list[str] | None = None) -> None:
                                                            '10,0.5'],
                       help='pose errors as dir,rot in degrees')
   args = parser.parse_args(argv)
-  sequences = foundation.load_sequences(args.data, args.split, *_frame_size(args.data))
+  meta = synthetic.read_metadata(args.data)
+  sequences = foundation.load_sequences(args.data, args.split, int(meta['height']),
+                                        int(meta['width']))
   data = pairs(sequences, args.every)
   print(f'{args.data} {args.split}: {len(data["target"])} pairs; lowest photometric term over '
         f'the scales {SCALES} at each log-log slope')
@@ -115,13 +117,6 @@ def main(argv: list[str] | None = None) -> None:
     right, flat = best[SLOPES.index(1.0)], best[SLOPES.index(0.7)]
     print(f'{direction_deg:g}, {rotation_deg:g} | ' + ' | '.join(f'{v:.4f}' for v in best)
           + f' | {100 * (flat - right) / right:+.0f} %')
-
-
-def _frame_size(root: str) -> tuple[int, int]:
-  """The rendered (height, width) that the set's ``synthetic.json`` records."""
-  with open(os.path.join(root, 'synthetic.json'), encoding='utf-8') as f:
-    meta = json.load(f)
-  return int(meta['height']), int(meta['width'])
 
 
 if __name__ == '__main__':

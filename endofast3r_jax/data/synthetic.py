@@ -713,6 +713,18 @@ def is_generated(root: str | os.PathLike[str]) -> bool:
   return (pathlib.Path(root) / METADATA).is_file()
 
 
+def read_metadata(root: str | os.PathLike[str]) -> dict:
+  """The set's ``synthetic.json`` (what :func:`generate` wrote); unreadable is a DataError."""
+  path = pathlib.Path(root) / METADATA
+  try:
+    meta = json.loads(path.read_text())
+  except (OSError, ValueError) as e:
+    raise DataError(f'{path}: cannot read the synthetic set\'s metadata: {e}') from e
+  if not isinstance(meta, dict):
+    raise DataError(f'{path}: cannot read the synthetic set\'s metadata: not a JSON object')
+  return meta
+
+
 def ensure(data_cfg) -> pathlib.Path:
   """Generates ``data_cfg.synthetic`` into ``data_cfg.root`` unless it already holds a set;
   a set from another version of the generator is an error (its scenes differ)."""
@@ -723,11 +735,8 @@ def ensure(data_cfg) -> pathlib.Path:
              domain=s.domain)
     return root
   path = root / METADATA
-  try:
-    meta = json.loads(path.read_text())
-    version, domain = meta.get('version'), meta.get('domain')
-  except (OSError, ValueError, AttributeError) as e:
-    raise DataError(f'{path}: cannot read the synthetic set\'s metadata: {e}') from e
+  meta = read_metadata(root)
+  version, domain = meta.get('version'), meta.get('domain')
   regenerate = (f'Delete {root} and regenerate it: python -m endofast3r_jax.data.synthetic '
                 f'--out {root} --domain {s.domain} --sequences {s.sequences} --frames '
                 f'{s.frames} --seed {s.seed} --height {data_cfg.height} --width {data_cfg.width}')

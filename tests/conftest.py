@@ -1,6 +1,7 @@
 """Shared test set-up: float32 matmuls at full precision everywhere (TF32 on GPUs would change
-what the 1e-4 / 1e-5 tolerances mean), a deterministic numpy RNG per test, and the environment
-of the training subprocesses."""
+what the 1e-4 / 1e-5 tolerances mean), XLA's quick compile (the suite's time is mostly
+compilation; the subprocess runs below have always used it), a deterministic numpy RNG per
+test, and the environment of the training subprocesses."""
 
 import os
 
@@ -11,6 +12,21 @@ import numpy as np
 import pytest
 
 jax.config.update('jax_default_matmul_precision', 'highest')
+# The default suite's programs compile with fewer of XLA's and LLVM's backend passes
+# (tests/test_objective.py: 114 s instead of 157 s). What the tests check (values, gradients,
+# bitwise resume) does not depend on those passes; benchmarks/ time the optimised programs.
+jax.config.update('jax_disable_most_optimizations', True)
+
+
+@pytest.fixture(autouse=True)
+def optimised_compile_for_slow_tests(request):
+  """The ``slow`` tests run real-size programs, whose run time the backend passes decide."""
+  if request.node.get_closest_marker('slow') is None:
+    yield
+    return
+  jax.config.update('jax_disable_most_optimizations', False)
+  yield
+  jax.config.update('jax_disable_most_optimizations', True)
 
 
 @pytest.fixture

@@ -4,7 +4,6 @@ same loss on the same weights and inputs, and train the same partition."""
 import math
 import os
 
-import jax
 import pytest
 
 torch = pytest.importorskip('torch')
@@ -14,15 +13,13 @@ pytest.importorskip('torchmetrics')
 
 @pytest.fixture
 def quick_settings(monkeypatch):
-  """XLA's quick compile (the subprocess tests' JAX_DISABLE_MOST_OPTIMIZATIONS) and one torch
-  thread for this test; the torch threads and the XLA_FLAGS that importing
-  benchmarks/train_step.py extends are restored afterwards."""
+  """One torch thread for this test (XLA's quick compile is the suite's, tests/conftest.py);
+  the torch threads and the XLA_FLAGS that importing benchmarks/train_step.py extends are
+  restored afterwards."""
   monkeypatch.setenv('XLA_FLAGS', os.environ.get('XLA_FLAGS', ''))
-  previous = jax.config.read('jax_disable_most_optimizations'), torch.get_num_threads()
-  jax.config.update('jax_disable_most_optimizations', True)
+  previous = torch.get_num_threads()
   yield
-  jax.config.update('jax_disable_most_optimizations', previous[0])
-  torch.set_num_threads(previous[1])
+  torch.set_num_threads(previous)
 
 
 def test_torch_and_jax_main_phase_steps_agree(quick_settings):

@@ -1,7 +1,7 @@
 r"""How precise must the pose be for the photometric objective to teach depth? A scan on a synthetic set.
 
     python tools/objective_landscape.py --data data/endoscope [--split train] [--every 25] \
-        [--pose_errors 0,0 5,0 10,0 20,0 0,0.5 10,0.5]
+        [--pose_errors 0,0 5,0 10,0 20,0 0,0.5 10,0.5] [--scales 0.7 0.85 1 1.2 1.4]
 
 On the targets at every ``--every``-th frame of the split's sequences, with both neighbours as
 sources, it evaluates the objective's photometric term (``geometry.warp_by_depth`` +
@@ -13,7 +13,8 @@ sources, it evaluates the objective's photometric term (``geometry.warp_by_depth
   orthogonal to it and the GT rotation composed with a random ``rot``-degree rotation, one
   draw per pair (seed 0).
 
-For each pose error it prints the lowest loss over the scales at each slope. With the GT pose
+For each pose error it prints the lowest loss over the scales at each slope, and the scale
+where slope 1 is lowest. With the GT pose
 the minimum sits at the GT's shape; the gap between slope 1 and a flattened map is how much the
 objective prefers the right shape, and so how much a depth network can learn from it at that
 pose error. docs/training.md ("What the demo does not show yet") quotes its output.
@@ -85,10 +86,11 @@ def _photometric(source: jnp.ndarray, target: jnp.ndarray, depth: jnp.ndarray, k
   return losses.reprojection_loss(warped, target, jnp.ones(target.shape[:3] + (1,)))
 
 
-def landscape(data: dict[str, np.ndarray], poses: np.ndarray) -> np.ndarray:
+def landscape(data: dict[str, np.ndarray], poses: np.ndarray,
+              scales: tuple[float, ...] = SCALES) -> np.ndarray:
   """[slopes, scales] photometric term of the reshaped GT depths under ``poses``."""
   arrays = [jnp.asarray(data[name]) for name in ('source', 'target', 'depth', 'K')]
-  return np.array([[float(_photometric(*arrays, jnp.asarray(poses), p, s)) for s in SCALES]
+  return np.array([[float(_photometric(*arrays, jnp.asarray(poses), p, s)) for s in scales]
                    for p in SLOPES])
 
 
@@ -101,22 +103,27 @@ def main(argv: list[str] | None = None) -> None:
   parser.add_argument('--pose_errors', nargs='*', default=['0,0', '5,0', '10,0', '20,0', '0,0.5',
                                                            '10,0.5'],
                       help='pose errors as dir,rot in degrees')
+  parser.add_argument('--scales', type=float, nargs='*', default=list(SCALES),
+                      help=f'depth scales to search at each slope {SCALES}')
   args = parser.parse_args(argv)
   meta = synthetic.read_metadata(args.data)
   sequences = foundation.load_sequences(args.data, args.split, int(meta['height']),
                                         int(meta['width']))
   data = pairs(sequences, args.every)
+  scales = tuple(args.scales)
   print(f'{args.data} {args.split}: {len(data["target"])} pairs; lowest photometric term over '
-        f'the scales {SCALES} at each log-log slope')
+        f'the scales {scales} at each log-log slope')
   print('pose error (dir, rot deg) | ' + ' | '.join(f'slope {p}' for p in SLOPES)
-        + ' | slope 1 vs 0.7')
+        + ' | slope 1 vs 0.7 | best scale at slope 1')
   for spec in args.pose_errors:
     direction_deg, rotation_deg = (float(x) for x in spec.split(','))
     poses = perturbed(data['pose'], direction_deg, rotation_deg, np.random.default_rng(0))
-    best = landscape(data, poses).min(axis=1)
+    table = landscape(data, poses, scales)
+    best = table.min(axis=1)
     right, flat = best[SLOPES.index(1.0)], best[SLOPES.index(0.7)]
     print(f'{direction_deg:g}, {rotation_deg:g} | ' + ' | '.join(f'{v:.4f}' for v in best)
-          + f' | {100 * (flat - right) / right:+.0f} %')
+          + f' | {100 * (flat - right) / right:+.0f} % | '
+          f'{scales[int(table[SLOPES.index(1.0)].argmin())]:g}')
 
 
 if __name__ == '__main__':

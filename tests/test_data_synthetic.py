@@ -291,13 +291,17 @@ def test_objective_landscape_perturbs_the_pose_by_the_angles_asked():
 
 
 def test_objective_landscape_is_lowest_at_the_gt_shape_and_flattens_with_pose_error(root):
-  """With the GT pose the photometric term is lowest at slope 1 and scale 1; a 20-degree
-  direction error raises it and shrinks the flattened map's extra cost."""
+  """With the GT pose the photometric term is lowest at slope 1 and scale 1, and a map 30 times
+  farther (``scales``) costs more; a 20-degree direction error raises the term and shrinks the
+  flattened map's extra cost."""
   tool = _objective_landscape()
   data = tool.pairs(foundation.load_sequences(root, 'train', 256, 320), 2)
   right = tool.landscape(data, data['pose'])
   assert np.unravel_index(right.argmin(), right.shape) == (tool.SLOPES.index(1.0),
                                                            tool.SCALES.index(1.0))
+  near_far = tool.landscape(data, data['pose'], scales=(1.0, 30.0))
+  np.testing.assert_allclose(near_far[:, 0], right[:, tool.SCALES.index(1.0)], rtol=1e-6)
+  assert near_far[tool.SLOPES.index(1.0), 1] > near_far[tool.SLOPES.index(1.0), 0]
   wrong = tool.landscape(data, tool.perturbed(data['pose'], 20.0, 0.0, np.random.default_rng(0)))
   gap = lambda table: table[tool.SLOPES.index(0.7)].min() / table[tool.SLOPES.index(1.0)].min()
   assert wrong.min() > 2 * right.min()

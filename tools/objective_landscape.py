@@ -77,21 +77,24 @@ def perturbed(poses: np.ndarray, direction_deg: float, rotation_deg: float,
 
 
 @jax.jit
-def _photometric(source: jnp.ndarray, target: jnp.ndarray, depth: jnp.ndarray, k: jnp.ndarray,
-                 poses: jnp.ndarray, slope: jnp.ndarray, scale: jnp.ndarray) -> jnp.ndarray:
-  """The photometric term with each depth map reshaped to scale * m * (depth / m) ** slope."""
-  median = jnp.median(depth.reshape(len(depth), -1), axis=1)[:, None, None]
+def _photometric(source: jnp.ndarray, target: jnp.ndarray, depth: jnp.ndarray,
+                 median: jnp.ndarray, k: jnp.ndarray, k_inv: jnp.ndarray, poses: jnp.ndarray,
+                 slope: jnp.ndarray, scale: jnp.ndarray) -> jnp.ndarray:
+  """The photometric term with each depth map reshaped to scale * median * (depth / median) **
+  slope (``median`` [P, 1, 1], each map's own)."""
   reshaped = scale * median * (depth / median) ** slope
-  warped = geometry.warp_by_depth(source, reshaped[..., None], k, jnp.linalg.inv(k), poses)
+  warped = geometry.warp_by_depth(source, reshaped[..., None], k, k_inv, poses)
   return losses.reprojection_loss(warped, target, jnp.ones(target.shape[:3] + (1,)))
 
 
 def landscape(data: dict[str, np.ndarray], poses: np.ndarray,
               scales: tuple[float, ...] = SCALES) -> np.ndarray:
   """[slopes, scales] photometric term of the reshaped GT depths under ``poses``."""
-  arrays = [jnp.asarray(data[name]) for name in ('source', 'target', 'depth', 'K')]
-  return np.array([[float(_photometric(*arrays, jnp.asarray(poses), p, s)) for s in scales]
-                   for p in SLOPES])
+  source, target, depth, k = (jnp.asarray(data[name]) for name in ('source', 'target', 'depth',
+                                                                   'K'))
+  median = jnp.median(depth.reshape(len(depth), -1), axis=1)[:, None, None]
+  fixed = (source, target, depth, median, k, jnp.linalg.inv(k), jnp.asarray(poses))
+  return np.array([[float(_photometric(*fixed, p, s)) for s in scales] for p in SLOPES])
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -111,6 +111,23 @@ def scale_invariant_disparity_loss(pred: jnp.ndarray, depth: jnp.ndarray) -> jnp
   return jnp.mean(mean(jnp.abs(aligned - target) / norm))
 
 
+def affine_invariant_disparity_loss(pred: jnp.ndarray, depth: jnp.ndarray) -> jnp.ndarray:
+  """Depth Anything's affine-invariant L1 on disparity (MiDaS's ssi loss): each image's
+  prediction and GT inverse depth are shifted by their median and divided by their mean
+  absolute deviation from it, over the valid pixels, then compared. pred [B, H, W], depth
+  [B, H, W] mm (0 = invalid)."""
+  valid = depth > 0
+  target = jnp.where(valid, 1.0 / jnp.maximum(depth, 1e-6), 0.0)
+  n = jnp.maximum(valid.sum((1, 2)), 1)
+
+  def normalise(x):
+    t = jnp.nanmedian(jnp.where(valid, x, jnp.nan), axis=(1, 2))[:, None, None]
+    s = (jnp.abs(x - t) * valid).sum((1, 2)) / n
+    return (x - t) / jnp.maximum(s, 1e-12)[:, None, None]
+
+  return jnp.mean((jnp.abs(normalise(pred) - normalise(target)) * valid).sum((1, 2)) / n)
+
+
 def pose_loss(pred: jnp.ndarray, gt: jnp.ndarray) -> jnp.ndarray:
   """Chordal rotation distance + distance of the unit translation directions (Reloc3r's
   rotation and translation-direction objective, without the arccos's unbounded gradient)."""
@@ -276,14 +293,14 @@ def predict_disparity(model, params, images_norm: jnp.ndarray) -> jnp.ndarray:
 
 
 def train_depth(model, data, val, *, steps: int, batch: int, learning_rate: float, seed: int,
-                log: Callable[[str], None]) -> tuple[dict, dict]:
+                log: Callable[[str], None], loss: str = 'scale') -> tuple[dict, dict]:
   height, width = data[0].frames.shape[1:3]
   params = model.init(jax.random.key(seed), jnp.zeros((1, height, width, 3)))['params']
 
   def loss_fn(params, x, depth):
     disp = model.apply({'params': params}, x)
     disp = depth_anything.postprocess_relative_depth(disp, depth.shape[1:3])
-    return scale_invariant_disparity_loss(disp, depth)
+    return DEPTH_LOSSES[loss](disp, depth)
 
   params = fit(loss_fn, params, lambda rng: depth_batch(data, batch, rng), steps,
                 learning_rate, seed, log, 'depth')
@@ -322,6 +339,9 @@ def evaluate_depth(model, params, val: list[Sequence_]) -> dict:
       gts.append(seq.depth[n])
   metrics = depth_metrics.evaluate_depth(preds, gts)
   return {'abs_rel': float(metrics['abs_rel']), 'frames': len(gts)}
+
+
+DEPTH_LOSSES = {'scale': scale_invariant_disparity_loss, 'affine': affine_invariant_disparity_loss}
 
 
 class FlowPretext(nn.Module):
@@ -464,6 +484,7 @@ def main(argv: Sequence[str] | None = None) -> None:
   parser.add_argument('--pose_steps', type=int, default=1500)
   parser.add_argument('--correspondence_steps', type=int, default=2000,
                       help='pose pretraining stage 1, the two-crop correspondence pretext')
+  parser.add_argument('--depth_loss', choices=('scale', 'affine'), default='scale')
   parser.add_argument('--batch_size', type=int, default=8)
   parser.add_argument('--learning_rate', type=float, default=3e-4)
   parser.add_argument('--seed', type=int, default=0)
@@ -489,7 +510,8 @@ def main(argv: Sequence[str] | None = None) -> None:
             'learning_rate': args.learning_rate, 'seed': args.seed}
   if args.only in (None, 'depth'):
     model = depth_network(config.model.depth)
-    params, metrics = train_depth(model, *sets(args.data), steps=args.depth_steps, **common)
+    params, metrics = train_depth(model, *sets(args.data), steps=args.depth_steps,
+                                  loss=args.depth_loss, **common)
     write_safetensors(out / DEPTH_FILE, da_weights.depth_anything_state_dict(params), metrics)
     record['depth'] = {'data': str(args.data), **source, 'steps': args.depth_steps,
                        'output_median': OUTPUT_MEDIAN, 'val': metrics}

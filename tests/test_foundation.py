@@ -88,6 +88,46 @@ def test_scale_invariant_disparity_loss_ignores_the_scale_and_invalid_pixels(rng
   np.testing.assert_allclose(loss(scrambled), reference, rtol=1e-6)
 
 
+
+def _affine_loss_numpy(pred, depth):
+  losses = []
+  for p, d in zip(pred, depth):
+    valid = d > 0
+    normalised = []
+    for x in (p[valid], 1.0 / d[valid]):
+      t = np.median(x)
+      normalised.append((x - t) / np.mean(np.abs(x - t)))
+    losses.append(np.mean(np.abs(normalised[0] - normalised[1])))
+  return np.mean(losses)
+
+
+def test_affine_invariant_disparity_loss_matches_numpy(rng):
+  depth = _depth_maps(rng)
+  pred = rng.uniform(0.01, 1.0, depth.shape).astype(np.float32)
+  loss = float(foundation.affine_invariant_disparity_loss(jnp.asarray(pred), jnp.asarray(depth)))
+  expected = _affine_loss_numpy(pred, depth)
+  assert expected > 0.1
+  np.testing.assert_allclose(loss, expected, rtol=1e-5)
+
+
+def test_affine_invariant_disparity_loss_ignores_scale_shift_and_invalid_pixels(rng):
+  depth = _depth_maps(rng)
+  scales, shifts = np.array([0.3, 7.0, 120.0]), np.array([-0.02, 0.0, 3.0])
+  exact = np.where(depth > 0, scales[:, None, None] / np.maximum(depth, 1e-6)
+                   + shifts[:, None, None], rng.uniform(-5, 5, depth.shape))
+  loss = lambda p: float(foundation.affine_invariant_disparity_loss(jnp.asarray(p, jnp.float32),
+                                                                    jnp.asarray(depth)))
+  assert abs(loss(exact)) < 1e-5
+  pred = rng.uniform(0.01, 1.0, depth.shape).astype(np.float32)
+  reference = loss(pred)
+  np.testing.assert_allclose(loss(2.5 * pred - 0.7), reference, rtol=1e-5)
+  scrambled = np.where(depth > 0, pred, rng.uniform(-100.0, 100.0, depth.shape))
+  assert not np.array_equal(scrambled, pred)
+  np.testing.assert_allclose(loss(scrambled), reference, rtol=1e-6)
+  # the scale-only loss is not shift-invariant: the two losses differ where it matters
+  assert float(foundation.scale_invariant_disparity_loss(jnp.asarray(exact, jnp.float32),
+                                                         jnp.asarray(depth))) > 1e-3
+
 def _random_poses(rng, n):
   out = np.tile(np.eye(4), (n, 1, 1))
   out[:, :3, :3] = Rotation.random(n, random_state=rng.integers(1 << 30)).as_matrix()

@@ -484,7 +484,10 @@ def main(argv: Sequence[str] | None = None) -> None:
   parser.add_argument('--pose_steps', type=int, default=1500)
   parser.add_argument('--correspondence_steps', type=int, default=2000,
                       help='pose pretraining stage 1, the two-crop correspondence pretext')
-  parser.add_argument('--depth_loss', choices=('scale', 'affine'), default='scale')
+  parser.add_argument('--depth_loss', choices=('scale', 'affine'), default='scale',
+                      help='scale: the scale-invariant L1 of the shipped model (default); '
+                      'affine: Depth Anything\'s affine-invariant loss, whose disparity keeps '
+                      'a shift that median scaling cannot remove (docs/training.md)')
   parser.add_argument('--batch_size', type=int, default=8)
   parser.add_argument('--learning_rate', type=float, default=3e-4)
   parser.add_argument('--seed', type=int, default=0)

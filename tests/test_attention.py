@@ -42,12 +42,19 @@ def test_attention_gradients_match_jax_nn(rng):
 
 
 def test_bfloat16_inputs_keep_a_float32_softmax(rng):
+  """Against torch's attention in float64 on the same bfloat16 inputs: within bfloat16
+  rounding, and no farther than jax.nn.dot_product_attention's bfloat16 path is, at its worst
+  and on average."""
   q, k, v = (jnp.asarray(t, jnp.bfloat16) for t in _qkv(rng))
   out = attention.dot_product_attention(q, k, v)
   assert out.dtype == jnp.bfloat16
-  ref = jax.nn.dot_product_attention(q, k, v)
-  np.testing.assert_allclose(np.asarray(out, np.float32), np.asarray(ref, np.float32),
-                             atol=2e-2)
+  to_torch = lambda t: torch.from_numpy(np.asarray(t, np.float32)).double().transpose(1, 2)
+  ref = torch.nn.functional.scaled_dot_product_attention(
+      to_torch(q), to_torch(k), to_torch(v)).transpose(1, 2).numpy()
+  error = np.abs(np.asarray(out, np.float32) - ref)
+  jax_nn_error = np.abs(np.asarray(jax.nn.dot_product_attention(q, k, v), np.float32) - ref)
+  assert error.max() < 2e-2 and error.max() <= jax_nn_error.max(), (error.max(), jax_nn_error.max())
+  assert error.mean() <= jax_nn_error.mean(), (error.mean(), jax_nn_error.mean())
 
 
 def test_cpu_program_runs_one_head_at_a_time_when_the_logits_are_large(rng):

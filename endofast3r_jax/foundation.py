@@ -128,6 +128,10 @@ def affine_invariant_disparity_loss(pred: jnp.ndarray, depth: jnp.ndarray) -> jn
   return jnp.mean((jnp.abs(normalise(pred) - normalise(target)) * valid).sum((1, 2)) / n)
 
 
+# foundation --depth_loss: the depth model's pretraining loss
+DEPTH_LOSSES = {'scale': scale_invariant_disparity_loss, 'affine': affine_invariant_disparity_loss}
+
+
 def pose_loss(pred: jnp.ndarray, gt: jnp.ndarray) -> jnp.ndarray:
   """Chordal rotation distance + distance of the unit translation directions (Reloc3r's
   rotation and translation-direction objective, without the arccos's unbounded gradient)."""
@@ -339,9 +343,6 @@ def evaluate_depth(model, params, val: list[Sequence_]) -> dict:
       gts.append(seq.depth[n])
   metrics = depth_metrics.evaluate_depth(preds, gts)
   return {'abs_rel': float(metrics['abs_rel']), 'frames': len(gts)}
-
-
-DEPTH_LOSSES = {'scale': scale_invariant_disparity_loss, 'affine': affine_invariant_disparity_loss}
 
 
 class FlowPretext(nn.Module):

@@ -53,7 +53,8 @@ def test_bfloat16_inputs_keep_a_float32_softmax(rng):
       to_torch(q), to_torch(k), to_torch(v)).transpose(1, 2).numpy()
   error = np.abs(np.asarray(out, np.float32) - ref)
   jax_nn_error = np.abs(np.asarray(jax.nn.dot_product_attention(q, k, v), np.float32) - ref)
-  assert error.max() < 2e-2 and error.max() <= jax_nn_error.max(), (error.max(), jax_nn_error.max())
+  assert error.max() < 2e-2, error.max()
+  assert error.max() <= jax_nn_error.max(), (error.max(), jax_nn_error.max())
   assert error.mean() <= jax_nn_error.mean(), (error.mean(), jax_nn_error.mean())
 
 

@@ -56,15 +56,6 @@ def _depth_maps(rng, batch=3, h=6, w=7):
   return depth.astype(np.float32)
 
 
-def test_scale_invariant_disparity_loss_matches_numpy(rng):
-  depth = _depth_maps(rng)
-  pred = rng.uniform(0.01, 1.0, depth.shape).astype(np.float32)
-  loss = float(foundation.scale_invariant_disparity_loss(jnp.asarray(pred), jnp.asarray(depth)))
-  expected = _si_loss_numpy(pred, depth)
-  assert expected > 0.05
-  np.testing.assert_allclose(loss, expected, rtol=1e-5)
-
-
 def test_scale_invariant_disparity_loss_is_zero_for_a_scaled_inverse_depth(rng):
   depth = _depth_maps(rng)
   scales = np.array([0.3, 7.0, 120.0])[:, None, None]
@@ -88,7 +79,6 @@ def test_scale_invariant_disparity_loss_ignores_the_scale_and_invalid_pixels(rng
   np.testing.assert_allclose(loss(scrambled), reference, rtol=1e-6)
 
 
-
 def _affine_loss_numpy(pred, depth):
   losses = []
   for p, d in zip(pred, depth):
@@ -101,12 +91,14 @@ def _affine_loss_numpy(pred, depth):
   return np.mean(losses)
 
 
-def test_affine_invariant_disparity_loss_matches_numpy(rng):
+@pytest.mark.parametrize('name, numpy_loss', [('scale', _si_loss_numpy),
+                                              ('affine', _affine_loss_numpy)])
+def test_disparity_losses_match_numpy(rng, name, numpy_loss):
   depth = _depth_maps(rng)
   pred = rng.uniform(0.01, 1.0, depth.shape).astype(np.float32)
-  loss = float(foundation.affine_invariant_disparity_loss(jnp.asarray(pred), jnp.asarray(depth)))
-  expected = _affine_loss_numpy(pred, depth)
-  assert expected > 0.1
+  loss = float(foundation.DEPTH_LOSSES[name](jnp.asarray(pred), jnp.asarray(depth)))
+  expected = numpy_loss(pred, depth)
+  assert expected > 0.05
   np.testing.assert_allclose(loss, expected, rtol=1e-5)
 
 

@@ -24,7 +24,7 @@ def _one_head_at_a_time(q: jnp.ndarray, k: jnp.ndarray, v: jnp.ndarray,
     logits = jnp.einsum('bnd,bmd->bnm', q1, k1, preferred_element_type=jnp.float32) * scale
     weights = jnp.exp(logits - logits.max(axis=-1, keepdims=True))
     # The softmax's division moves after the product with v: [Nq, d] divisions instead of a
-    # pass over the [Nq, Nk] probabilities (13-24 % faster at the ViTs' sizes).
+    # pass over the [Nq, Nk] probabilities (12-24 % faster at the ViTs' sizes, docs/training.md).
     out = jnp.einsum('bnm,bmd->bnd', weights.astype(v1.dtype), v1,
                      preferred_element_type=jnp.float32)
     return (out / weights.sum(axis=-1, keepdims=True)).astype(v1.dtype)

@@ -120,6 +120,7 @@ def test_affine_invariant_disparity_loss_ignores_scale_shift_and_invalid_pixels(
   assert float(foundation.scale_invariant_disparity_loss(jnp.asarray(exact, jnp.float32),
                                                          jnp.asarray(depth))) > 1e-3
 
+
 def _random_poses(rng, n):
   out = np.tile(np.eye(4), (n, 1, 1))
   out[:, :3, :3] = Rotation.random(n, random_state=rng.integers(1 << 30)).as_matrix()

@@ -52,6 +52,7 @@ import multiprocessing
 import os
 import pathlib
 import sys
+import threading
 import time
 import warnings
 from typing import Sequence
@@ -796,16 +797,21 @@ def depth_fn(root: str | os.PathLike[str]):
 def pose_fn(root: str | os.PathLike[str]):
   """``pose_gt[i] = C_{n+f_i}⁻¹·C_n``: maps frame-0 camera points into frame f_i (cam_T_cam)."""
   cache: dict[str, np.ndarray] = {}
+  # The pipeline's worker threads share the cache. One lock: each file is read once, and no two
+  # np.load calls parse .npy headers (ast.literal_eval) at once, which CPython 3.11.7 can fail
+  # with "SystemError: AST constructor recursion depth mismatch".
+  lock = threading.Lock()
 
   def poses(line: SplitLine, frame_ids: Sequence[int]) -> np.ndarray:
-    if line.folder not in cache:
-      path = poses_path(root, line.folder)
-      try:
-        cache[line.folder] = np.load(path)['cam_to_world']
-      except (OSError, KeyError, ValueError) as e:
-        raise DataError(f'{path}: cannot read cam_to_world (split line {line.where}): '
-                               f'{e}') from e
-    c = cache[line.folder]
+    with lock:
+      if line.folder not in cache:
+        path = poses_path(root, line.folder)
+        try:
+          cache[line.folder] = np.load(path)['cam_to_world']
+        except (OSError, KeyError, ValueError) as e:
+          raise DataError(f'{path}: cannot read cam_to_world (split line {line.where}): '
+                          f'{e}') from e
+      c = cache[line.folder]
     centre = c[line.frame - 1]
     return np.stack([np.linalg.inv(c[line.frame + f - 1]) @ centre
                      for f in frame_ids]).astype(np.float32)

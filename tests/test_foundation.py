@@ -595,3 +595,20 @@ def test_pose_by_gap_tells_a_motion_reader_from_an_order_blind_model(rng):
   assert read[3] == pytest.approx(np.degrees(0.06), abs=0.01)
   blind_row = [float(v) for v in re.fullmatch(pattern, pose_by_gap.gap_row(blind, [seq], 3)).groups()]
   assert blind_row[0] == blind_row[1] == read[1] and blind_row[2] == read[3] and blind_row[4] == -1.0
+
+
+def test_diagnose_run_scores_each_fifth_of_the_gt_depth(rng):
+  """tools/diagnose_run.py's depth fifths: a prediction right up to scale in the nearest 60 % of
+  the pixels and 1.5 times too far beyond, median-scaled, has AbsRel 0 in the near fifths and
+  0.5 in the far ones; invalid GT pixels are left out."""
+  import sys  # pylint: disable=g-import-not-at-top
+  sys.path.insert(0, str(SHIPPED.parents[2] / 'tools'))
+  import diagnose_run  # pylint: disable=g-import-not-at-top
+  gt = rng.permutation(np.linspace(10.0, 60.0, 500)).reshape(20, 25)
+  far = gt > np.quantile(gt, 0.6)
+  pred = 3.0 * np.where(far, 1.5 * gt, gt)
+  gt_with_holes = np.where(rng.random(gt.shape) < 0.1, 0.0, gt)
+  fifths = diagnose_run.abs_rel_by_depth_fifth(pred, gt)
+  np.testing.assert_allclose(fifths, [0.0, 0.0, 0.0, 0.5, 0.5], atol=1e-12)
+  holes = diagnose_run.abs_rel_by_depth_fifth(np.where(gt_with_holes > 0, pred, 1e9), gt_with_holes)
+  np.testing.assert_allclose(holes[[0, 1, 4]], [0.0, 0.0, 0.5], atol=1e-12)

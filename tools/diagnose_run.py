@@ -8,7 +8,8 @@ For each checkpoint step, on every ``--every``-th frame of the split's sequences
 - depth, per output scale s (each scale's disparity upsampled to full size, median-scaled per
   image like the evaluation): AbsRel and the median depth in the network's units;
 - the depth map's shape: the slope of log(pred) against log(GT) over all valid pixels (1 is
-  right; below 1 is flattened), and the mean log error of the farthest fifth of the pixels;
+  right; below 1 is flattened), the mean log error of the farthest fifth of the pixels, and
+  scale 0's AbsRel in each fifth of every image's GT depth, nearest first;
 - pose, on the consecutive pairs starting at those frames (view 1 = the earlier frame, the
   temporal order): the median cosine between predicted and GT translations, the median
   rotation error and the GT rotation (degrees);
@@ -49,6 +50,16 @@ def scale_disparities(model, variables, config, images: np.ndarray) -> list[np.n
           for d in disps]
 
 
+def abs_rel_by_depth_fifth(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
+  """AbsRel [5] of a median-scaled prediction in each fifth of one image's valid GT depths
+  (gt > 0), nearest first."""
+  valid = gt > 0
+  pred, gt = pred[valid] * np.median(gt[valid]) / np.median(pred[valid]), gt[valid]
+  fifth = np.minimum((np.argsort(np.argsort(gt)) * 5) // len(gt), 4)
+  return np.array([np.mean(np.abs(pred[fifth == k] - gt[fifth == k]) / gt[fifth == k])
+                   for k in range(5)])
+
+
 def depth_rows(scaled: list[np.ndarray], gts: np.ndarray, config) -> tuple[list[str], float]:
   """Per-scale AbsRel (the evaluation's own per-image protocol) and median depth, scale 0's
   shape (log-log slope, far-fifth bias); and scale 0's median depth / GT ratio."""
@@ -70,6 +81,9 @@ def depth_rows(scaled: list[np.ndarray], gts: np.ndarray, config) -> tuple[list[
   far = log_gt >= np.quantile(log_gt, 0.8)
   rows.append(f'  depth shape: log-log slope {slope:.3f}, mean log error of the farthest '
               f'fifth {log_error[far].mean():+.3f}')
+  fifths = np.mean([abs_rel_by_depth_fifth(1.0 / d, g) for d, g in zip(scaled[0], gts)], axis=0)
+  rows.append('  depth AbsRel by fifth of GT depth, near to far: '
+              + ' '.join(f'{v:.3f}' for v in fifths))
   return rows, float(np.median(1.0 / np.asarray(ratios)))
 
 

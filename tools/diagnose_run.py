@@ -62,7 +62,8 @@ def abs_rel_by_depth_fifth(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
 
 def depth_rows(scaled: list[np.ndarray], gts: np.ndarray, config) -> tuple[list[str], float]:
   """Per-scale AbsRel (the evaluation's own per-image protocol) and median depth, scale 0's
-  shape (log-log slope, far-fifth bias); and scale 0's median depth / GT ratio."""
+  shape (log-log slope, far-fifth bias, AbsRel per fifth of the GT depth); and scale 0's
+  median depth / GT ratio."""
   rows, ratios = [], None
   for s, disp in enumerate(scaled):
     frames = [depth_metrics.evaluate_frame(d, g, min_depth=config.eval.min_depth,

@@ -485,7 +485,7 @@ def main(argv: Sequence[str] | None = None) -> None:
   parser.add_argument('--pose_steps', type=int, default=1500)
   parser.add_argument('--correspondence_steps', type=int, default=2000,
                       help='pose pretraining stage 1, the two-crop correspondence pretext')
-  parser.add_argument('--depth_loss', choices=('scale', 'affine'), default='scale',
+  parser.add_argument('--depth_loss', choices=tuple(DEPTH_LOSSES), default='scale',
                       help='scale: the scale-invariant L1 of the shipped model (default); '
                       'affine: Depth Anything\'s affine-invariant loss, whose disparity keeps '
                       'a shift that median scaling cannot remove (docs/training.md)')

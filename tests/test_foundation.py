@@ -612,3 +612,32 @@ def test_diagnose_run_scores_each_fifth_of_the_gt_depth(rng):
   np.testing.assert_allclose(fifths, [0.0, 0.0, 0.0, 0.5, 0.5], atol=1e-12)
   holes = diagnose_run.abs_rel_by_depth_fifth(np.where(gt_with_holes > 0, pred, 1e9), gt_with_holes)
   np.testing.assert_allclose(holes[[0, 1, 4]], [0.0, 0.0, 0.5], atol=1e-12)
+
+
+def test_diagnose_run_trajectories_are_scored_as_eval_py_scores_them(tmp_path):
+  """tools/diagnose_run.py's trajectory row of a split's sequence gives the snippet ATE and
+  the constant-forward baseline that eval.py's pose protocol gives the same sequence as a
+  trajectory file, for a pose that depends on both frames' content."""
+  import sys  # pylint: disable=g-import-not-at-top
+  sys.path.insert(0, str(SHIPPED.parents[2] / 'tools'))
+  import diagnose_run  # pylint: disable=g-import-not-at-top
+  from endofast3r_jax.data import synthetic  # pylint: disable=g-import-not-at-top
+  from endofast3r_jax.evaluation import protocols  # pylint: disable=g-import-not-at-top
+  synthetic.generate(tmp_path, sequences=3, frames=12, seed=0, height=24, width=30, workers=1)
+  config = demo.get_config()
+  config.data.root, config.data.height, config.data.width = str(tmp_path), 24, 30
+  config.data.num_workers = 1
+
+  def pose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    out = np.broadcast_to(np.eye(4), (len(a), 4, 4)).copy()
+    out[:, :3, 3] = np.stack([a.mean((1, 2, 3)), 3.0 * (b - a).mean((1, 2, 3)),
+                              np.ones(len(a))], -1)
+    return out
+
+  predictor = protocols.Predictor('content', None, pose)
+  sequences = foundation.load_sequences(tmp_path, 'test', 24, 30)
+  expected = protocols.scared_pose(predictor, config, 1, log=lambda _: None)
+  assert diagnose_run.trajectory_rows(predictor, sequences, config) == [
+      f'  trajectory 1: ATE {expected["ate_mean"]:.4f} (constant forward '
+      f'{expected["baselines"]["constant_forward"]["ate_mean"]:.4f})']
+  assert expected['ate_mean'] > 1e-3

@@ -1,7 +1,7 @@
 r"""Where a synthetic-data run's depth and pose stand against the ground truth, per checkpoint.
 
     python tools/diagnose_run.py --config configs/demo.py --checkpoint runs/demo \
-        [--steps 100 300] [--split val] [--every 10]
+        [--steps 100 300] [--split val] [--every 10] [--reloc3r_checkpoint FILE]
 
 For each checkpoint step, on every ``--every``-th frame of the split's sequences:
 
@@ -14,7 +14,10 @@ For each checkpoint step, on every ``--every``-th frame of the split's sequences
   temporal order): the median cosine between predicted and GT translations, the median
   rotation error and the GT rotation (degrees);
 - scale agreement: the predicted translation's ratio to the GT's against the depth's, whose
-  quotient is 1 when depth and pose describe the same scene size.
+  quotient is 1 when depth and pose describe the same scene size;
+- each whole sequence of the split as a trajectory, scored by ``eval.py``'s code (5-frame
+  snippet ATE, beside the constant forward motion's): with ``--split train``, whether the pose
+  learns on the sequences it trains on. ``--reloc3r_checkpoint`` adds the zero-shot Reloc3r's.
 
 docs/training.md ("What the demo does not show yet") quotes its output.
 """
@@ -34,7 +37,9 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from endofast3r_jax import foundation  # pylint: disable=wrong-import-position
 from endofast3r_jax import geometry  # pylint: disable=wrong-import-position
 from endofast3r_jax.evaluation import depth_metrics  # pylint: disable=wrong-import-position
+from endofast3r_jax.data import synthetic  # pylint: disable=wrong-import-position
 from endofast3r_jax.evaluation import predictors  # pylint: disable=wrong-import-position
+from endofast3r_jax.evaluation import protocols  # pylint: disable=wrong-import-position
 from endofast3r_jax.models.endofast3r import EndoFASt3r  # pylint: disable=wrong-import-position
 from endofast3r_jax.training import checkpoint as ckpt  # pylint: disable=wrong-import-position
 
@@ -108,6 +113,20 @@ def pose_rows(predictor, sequences, every: int, depth_ratio: float) -> list[str]
           f'quotient {depth_ratio / ratios:.2f} (1 = depth and pose agree)']
 
 
+def trajectory_rows(predictor, sequences, config) -> list[str]:
+  """eval.py's snippet ATE of every sequence's consecutive pairs (frame n+1 -> frame n), with
+  the constant forward motion's beside it."""
+  rows = []
+  for k, seq in enumerate(sequences, start=1):
+    pred = protocols.predict_relative_poses(predictor, zip(seq.frames[:-1], seq.frames[1:]),
+                                            batch_size=config.eval.batch_size)
+    summary = protocols.score_trajectory(pred, synthetic.relative_poses(seq.cam_to_world),
+                                         snippet_length=config.eval.snippet_length)
+    rows.append(f'  trajectory {k}: ATE {summary["ate_mean"]:.4f} (constant forward '
+                f'{summary["baselines"]["constant_forward"]["ate_mean"]:.4f})')
+  return rows
+
+
 def main(argv: list[str] | None = None) -> None:
   parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
   parser.add_argument('--config', required=True, help='the run\'s config file')
@@ -116,6 +135,8 @@ def main(argv: list[str] | None = None) -> None:
                       help='checkpoint steps (default: every saved step)')
   parser.add_argument('--split', default='val', help='synthetic split role (val)')
   parser.add_argument('--every', type=int, default=10, help='frame stride (10)')
+  parser.add_argument('--reloc3r_checkpoint', default='',
+                      help='also score this zero-shot Reloc3r on the trajectories')
   args = parser.parse_args(argv)
   config = foundation.load_config(args.config)
   sequences = foundation.load_sequences(config.data.root, args.split, config.data.height,
@@ -125,12 +146,18 @@ def main(argv: list[str] | None = None) -> None:
   directory = ckpt.checkpoint_dir(args.checkpoint)
   steps = args.steps or sorted(int(n) for n in os.listdir(directory) if n.isdigit())
   print(f'{args.checkpoint}: {len(images)} {args.split} frames')
+  if args.reloc3r_checkpoint:
+    print(f'zero-shot {args.reloc3r_checkpoint}')
+    for row in trajectory_rows(predictors.zero_shot_reloc3r(args.reloc3r_checkpoint, config),
+                               sequences, config):
+      print(row)
   for step in steps:
     model, variables, built = predictors.load_trained(config, args.checkpoint, step)
     predictor = predictors.trained(built, model, variables)
     rows, depth_ratio = depth_rows(scale_disparities(model, variables, built, images), gts, built)
     print(f'step {step}')
-    for row in rows + pose_rows(predictor, sequences, args.every, depth_ratio):
+    for row in (rows + pose_rows(predictor, sequences, args.every, depth_ratio)
+                + trajectory_rows(predictor, sequences, built)):
       print(row)
 
 

@@ -15,9 +15,10 @@ For each checkpoint step, on every ``--every``-th frame of the split's sequences
   rotation error and the GT rotation (degrees);
 - scale agreement: the predicted translation's ratio to the GT's against the depth's, whose
   quotient is 1 when depth and pose describe the same scene size;
-- each whole sequence of the split as a trajectory, scored by ``eval.py``'s code (5-frame
-  snippet ATE, beside the constant forward motion's): with ``--split train``, whether the pose
-  learns on the sequences it trains on. ``--reloc3r_checkpoint`` adds the zero-shot Reloc3r's.
+- each whole sequence of the split as a trajectory, numbered in the split's order and scored
+  by ``eval.py``'s code (5-frame snippet ATE, beside the constant forward motion's): with
+  ``--split train``, whether the pose learns on the sequences it trains on.
+  ``--reloc3r_checkpoint`` adds the zero-shot Reloc3r's.
 
 docs/training.md ("What the demo does not show yet") quotes its output.
 """
@@ -36,8 +37,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from endofast3r_jax import foundation  # pylint: disable=wrong-import-position
 from endofast3r_jax import geometry  # pylint: disable=wrong-import-position
-from endofast3r_jax.evaluation import depth_metrics  # pylint: disable=wrong-import-position
 from endofast3r_jax.data import synthetic  # pylint: disable=wrong-import-position
+from endofast3r_jax.evaluation import depth_metrics  # pylint: disable=wrong-import-position
 from endofast3r_jax.evaluation import predictors  # pylint: disable=wrong-import-position
 from endofast3r_jax.evaluation import protocols  # pylint: disable=wrong-import-position
 from endofast3r_jax.models.endofast3r import EndoFASt3r  # pylint: disable=wrong-import-position

@@ -3,11 +3,13 @@ against numpy, the pretraining batches against the sequences they are drawn from
 shipped checkpoints (endofast3r_jax/data/foundation/) loading into configs/demo.py's model and
 the zero-shot predictors, every leaf equal to the file's tensor in Flax layout."""
 
+import importlib
 import json
 import logging
 import math
 import pathlib
 import re
+import sys
 
 import flax.linen as nn
 import jax
@@ -21,7 +23,9 @@ from scipy.spatial.transform import Rotation
 from configs import demo
 from endofast3r_jax import foundation
 from endofast3r_jax import pretrained
+from endofast3r_jax.data import synthetic
 from endofast3r_jax.evaluation import predictors
+from endofast3r_jax.evaluation import protocols
 from endofast3r_jax.models import depth_anything
 from endofast3r_jax.models import endofast3r
 from endofast3r_jax.models import reloc3r
@@ -36,6 +40,14 @@ STD = np.array([0.229, 0.224, 0.225])
 MIRROR = np.diag([-1.0, 1.0, 1.0, 1.0])
 # DPT's reassemble layers 0 and 1 upsample (x4, x2) with ConvTranspose2d: (in, out, kh, kw).
 DA_TRANSPOSED = re.compile(r'neck\.reassemble_stage\.layers\.[01]\.resize\.weight')
+
+
+def _tool(name: str):
+  """The module of ``tools/<name>.py`` (the tools are scripts, not a package)."""
+  tools = str(SHIPPED.parents[2] / 'tools')
+  if tools not in sys.path:
+    sys.path.insert(0, tools)
+  return importlib.import_module(name)
 
 
 # ---------------------------------------------------------------- losses
@@ -577,9 +589,7 @@ def test_imagenet_input_normalization_is_normalising_by_hand(rng):
 def test_pose_by_gap_tells_a_motion_reader_from_an_order_blind_model(rng):
   """tools/pose_by_gap.py's row: zero error and swap cosine 1 for a pose function that returns
   the GT motion of the frames it is shown, swap cosine -1 for a constant forward motion."""
-  import sys  # pylint: disable=g-import-not-at-top
-  sys.path.insert(0, str(SHIPPED.parents[2] / 'tools'))
-  import pose_by_gap  # pylint: disable=g-import-not-at-top
+  pose_by_gap = _tool('pose_by_gap')
   poses = np.tile(np.eye(4), (FRAMES, 1, 1))
   poses[:, :3, :3] = Rotation.from_rotvec(np.outer(np.arange(FRAMES), [0.0, 0.02, 0.0])).as_matrix()
   poses[:, :3, 3] = np.cumsum(rng.normal([0.4, 0.0, 1.0], 0.2, (FRAMES, 3)), axis=0)
@@ -601,9 +611,7 @@ def test_diagnose_run_scores_each_fifth_of_the_gt_depth(rng):
   """tools/diagnose_run.py's depth fifths: a prediction right up to scale in the nearest 60 % of
   the pixels and 1.5 times too far beyond, median-scaled, has AbsRel 0 in the near fifths and
   0.5 in the far ones; invalid GT pixels are left out."""
-  import sys  # pylint: disable=g-import-not-at-top
-  sys.path.insert(0, str(SHIPPED.parents[2] / 'tools'))
-  import diagnose_run  # pylint: disable=g-import-not-at-top
+  diagnose_run = _tool('diagnose_run')
   gt = rng.permutation(np.linspace(10.0, 60.0, 500)).reshape(20, 25)
   far = gt > np.quantile(gt, 0.6)
   pred = 3.0 * np.where(far, 1.5 * gt, gt)
@@ -618,11 +626,7 @@ def test_diagnose_run_trajectories_are_scored_as_eval_py_scores_them(tmp_path):
   """tools/diagnose_run.py's trajectory row of a split's sequence gives the snippet ATE and
   the constant-forward baseline that eval.py's pose protocol gives the same sequence as a
   trajectory file, for a pose that depends on both frames' content."""
-  import sys  # pylint: disable=g-import-not-at-top
-  sys.path.insert(0, str(SHIPPED.parents[2] / 'tools'))
-  import diagnose_run  # pylint: disable=g-import-not-at-top
-  from endofast3r_jax.data import synthetic  # pylint: disable=g-import-not-at-top
-  from endofast3r_jax.evaluation import protocols  # pylint: disable=g-import-not-at-top
+  diagnose_run = _tool('diagnose_run')
   synthetic.generate(tmp_path, sequences=3, frames=12, seed=0, height=24, width=30, workers=1)
   config = demo.get_config()
   config.data.root, config.data.height, config.data.width = str(tmp_path), 24, 30
@@ -637,7 +641,8 @@ def test_diagnose_run_trajectories_are_scored_as_eval_py_scores_them(tmp_path):
   predictor = protocols.Predictor('content', None, pose)
   sequences = foundation.load_sequences(tmp_path, 'test', 24, 30)
   expected = protocols.scared_pose(predictor, config, 1, log=lambda _: None)
-  assert diagnose_run.trajectory_rows(predictor, sequences, config) == [
+  poses = diagnose_run.sequence_poses(predictor, sequences, config.eval.batch_size)
+  assert diagnose_run.trajectory_rows(poses, sequences, config.eval.snippet_length) == [
       f'  trajectory 1: ATE {expected["ate_mean"]:.4f} (constant forward '
       f'{expected["baselines"]["constant_forward"]["ate_mean"]:.4f})']
   assert expected['ate_mean'] > 1e-3

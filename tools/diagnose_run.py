@@ -94,13 +94,20 @@ def depth_rows(scaled: list[np.ndarray], gts: np.ndarray, config) -> tuple[list[
   return rows, float(np.median(1.0 / np.asarray(ratios)))
 
 
-def pose_rows(predictor, sequences, every: int, depth_ratio: float) -> list[str]:
-  """Translation cosine, rotation error and scale agreement on consecutive pairs."""
+def sequence_poses(predictor, sequences, batch_size: int) -> list[np.ndarray]:
+  """Each sequence's predicted poses [N − 1, 4, 4] of its consecutive pairs (frame n+1 ->
+  frame n, view 1 the earlier frame), as eval.py predicts a trajectory."""
+  return [protocols.predict_relative_poses(predictor, zip(seq.frames[:-1], seq.frames[1:]),
+                                           batch_size=batch_size) for seq in sequences]
+
+
+def pose_rows(poses, sequences, every: int, depth_ratio: float) -> list[str]:
+  """Translation cosine, rotation error and scale agreement on every ``every``-th pair of
+  :func:`sequence_poses`."""
   cosines, rotation_errors, gt_rotations, ratios = [], [], [], []
-  for seq in sequences:
-    first = np.arange(0, len(seq.frames) - 1, every)
-    pred = predictor.pose(seq.frames[first], seq.frames[first + 1])
-    gt = np.linalg.inv(seq.cam_to_world[first]) @ seq.cam_to_world[first + 1]
+  for seq_poses, seq in zip(poses, sequences):
+    pred = seq_poses[::every]
+    gt = synthetic.relative_poses(seq.cam_to_world)[::every].astype(np.float64)
     t, g = pred[:, :3, 3], gt[:, :3, 3]
     cosines.append((t * g).sum(-1) / (np.linalg.norm(t, axis=-1) * np.linalg.norm(g, axis=-1)))
     rotation_errors.append(foundation.rotation_error_deg(pred, gt))
@@ -114,15 +121,13 @@ def pose_rows(predictor, sequences, every: int, depth_ratio: float) -> list[str]
           f'quotient {depth_ratio / ratios:.2f} (1 = depth and pose agree)']
 
 
-def trajectory_rows(predictor, sequences, config) -> list[str]:
-  """eval.py's snippet ATE of every sequence's consecutive pairs (frame n+1 -> frame n), with
-  the constant forward motion's beside it."""
+def trajectory_rows(poses, sequences, snippet_length: int) -> list[str]:
+  """eval.py's snippet ATE of each sequence's :func:`sequence_poses`, with the constant
+  forward motion's beside it."""
   rows = []
-  for k, seq in enumerate(sequences, start=1):
-    pred = protocols.predict_relative_poses(predictor, zip(seq.frames[:-1], seq.frames[1:]),
-                                            batch_size=config.eval.batch_size)
-    summary = protocols.score_trajectory(pred, synthetic.relative_poses(seq.cam_to_world),
-                                         snippet_length=config.eval.snippet_length)
+  for k, (seq_poses, seq) in enumerate(zip(poses, sequences), start=1):
+    summary = protocols.score_trajectory(seq_poses, synthetic.relative_poses(seq.cam_to_world),
+                                         snippet_length=snippet_length)
     rows.append(f'  trajectory {k}: ATE {summary["ate_mean"]:.4f} (constant forward '
                 f'{summary["baselines"]["constant_forward"]["ate_mean"]:.4f})')
   return rows
@@ -149,16 +154,18 @@ def main(argv: list[str] | None = None) -> None:
   print(f'{args.checkpoint}: {len(images)} {args.split} frames')
   if args.reloc3r_checkpoint:
     print(f'zero-shot {args.reloc3r_checkpoint}')
-    for row in trajectory_rows(predictors.zero_shot_reloc3r(args.reloc3r_checkpoint, config),
-                               sequences, config):
+    zero_shot = predictors.zero_shot_reloc3r(args.reloc3r_checkpoint, config)
+    for row in trajectory_rows(sequence_poses(zero_shot, sequences, config.eval.batch_size),
+                               sequences, config.eval.snippet_length):
       print(row)
   for step in steps:
     model, variables, built = predictors.load_trained(config, args.checkpoint, step)
     predictor = predictors.trained(built, model, variables)
     rows, depth_ratio = depth_rows(scale_disparities(model, variables, built, images), gts, built)
+    poses = sequence_poses(predictor, sequences, built.eval.batch_size)
     print(f'step {step}')
-    for row in (rows + pose_rows(predictor, sequences, args.every, depth_ratio)
-                + trajectory_rows(predictor, sequences, built)):
+    for row in (rows + pose_rows(poses, sequences, args.every, depth_ratio)
+                + trajectory_rows(poses, sequences, built.eval.snippet_length)):
       print(row)
 
 

@@ -642,7 +642,43 @@ def test_diagnose_run_trajectories_are_scored_as_eval_py_scores_them(tmp_path):
   sequences = foundation.load_sequences(tmp_path, 'test', 24, 30)
   expected = protocols.scared_pose(predictor, config, 1, log=lambda _: None)
   poses = diagnose_run.sequence_poses(predictor, sequences, config.eval.batch_size)
-  assert diagnose_run.trajectory_rows(poses, sequences, config.eval.snippet_length) == [
-      f'  trajectory 1: ATE {expected["ate_mean"]:.4f} (constant forward '
-      f'{expected["baselines"]["constant_forward"]["ate_mean"]:.4f})']
+  rows = diagnose_run.trajectory_rows(poses, sequences, config.eval.snippet_length)
+  assert rows[0] == (f'  trajectory 1: ATE {expected["ate_mean"]:.4f} (constant forward '
+                     f'{expected["baselines"]["constant_forward"]["ate_mean"]:.4f})')
+  assert len(rows) == 2 and rows[1].startswith('    translation direction error median ')
   assert expected['ate_mean'] > 1e-3
+
+
+def _random_walk(rng, frames: int) -> np.ndarray:
+  """Relative poses [frames, 4, 4]: small random rotations, mostly forward steps of varying
+  length."""
+  poses = np.broadcast_to(np.eye(4), (frames, 4, 4)).copy()
+  for pose in poses:
+    axis = rng.normal(size=3)
+    pose[:3, :3] = Rotation.from_rotvec(0.01 * axis / np.linalg.norm(axis)).as_matrix()
+    pose[:3, 3] = rng.uniform(0.4, 0.8) * np.array([0.2, -0.1, 1.0]) + rng.normal(0, 0.1, 3)
+  return poses
+
+
+def test_diagnose_run_splits_the_ate_into_translation_direction_and_length(rng):
+  """translation_parts: a pose with the GT's directions but other lengths has direction error 0,
+  ATE 0 once given the GT's lengths and its own ATE when given the GT's directions; a pose with
+  the GT's lengths but directions turned by 15 degrees is the other way round."""
+  diagnose_run = _tool('diagnose_run')
+  gt = _random_walk(rng, 40)
+  score = lambda p: protocols.score_trajectory(p, gt, snippet_length=5,
+                                               with_baselines=False)['ate_mean']
+  stretched = gt.copy()
+  stretched[:, :3, 3] *= rng.uniform(0.5, 2.0, (40, 1))
+  angle, with_lengths, with_directions = diagnose_run.translation_parts(stretched, gt, 5)
+  assert angle == pytest.approx(0.0, abs=1e-5) and with_lengths == pytest.approx(0.0, abs=1e-9)
+  assert with_directions == pytest.approx(score(stretched), rel=1e-9) and score(stretched) > 0.05
+
+  turned = gt.copy()
+  axes = np.cross(gt[:, :3, 3], [1.0, 0.0, 0.0])  # perpendicular to each translation
+  tilts = Rotation.from_rotvec(np.radians(15.0) * axes / np.linalg.norm(axes, axis=-1, keepdims=True))
+  turned[:, :3, 3] = tilts.apply(gt[:, :3, 3])
+  angle, with_lengths, with_directions = diagnose_run.translation_parts(turned, gt, 5)
+  assert angle == pytest.approx(15.0, abs=1e-5)
+  assert with_lengths == pytest.approx(score(turned), rel=1e-9) and score(turned) > 0.05
+  assert with_directions == pytest.approx(0.0, abs=1e-9)

@@ -18,7 +18,12 @@ For each checkpoint step, on every ``--every``-th frame of the split's sequences
 - each whole sequence of the split as a trajectory, numbered in the split's order and scored
   by ``eval.py``'s code (5-frame snippet ATE, beside the constant forward motion's): with
   ``--split train``, whether the pose learns on the sequences it trains on.
-  ``--reloc3r_checkpoint`` adds the zero-shot Reloc3r's.
+  ``--reloc3r_checkpoint`` adds the zero-shot Reloc3r's. Below each, what the ATE is made of:
+  the median angle between predicted and GT translations over all its pairs, and the ATE again
+  with each predicted translation given the GT's length, then the GT's direction.
+
+``--data_root`` scores another set than the config's, such as one rendered with longer held-out
+sequences (docs/training.md, "The embedded demo").
 
 docs/training.md ("What the demo does not show yet") quotes its output.
 """
@@ -121,15 +126,36 @@ def pose_rows(poses, sequences, every: int, depth_ratio: float) -> list[str]:
           f'quotient {depth_ratio / ratios:.2f} (1 = depth and pose agree)']
 
 
+def translation_parts(pred: np.ndarray, gt: np.ndarray,
+                      snippet_length: int) -> tuple[float, float, float]:
+  """What a trajectory's snippet ATE is made of, for relative poses [N, 4, 4]: the median angle
+  (degrees) between predicted and GT translations, and the ATE with each predicted translation
+  given the GT's length (its direction and the rotations kept), then the GT's direction (its
+  length and the rotations kept)."""
+  pred, gt = pred.astype(np.float64), gt.astype(np.float64)
+  t, g = pred[:, :3, 3], gt[:, :3, 3]
+  t_norm, g_norm = np.linalg.norm(t, axis=-1, keepdims=True), np.linalg.norm(g, axis=-1, keepdims=True)
+  cosine = np.clip((t * g).sum(-1, keepdims=True) / (t_norm * g_norm), -1.0, 1.0)
+  gt_lengths, gt_directions = pred.copy(), pred.copy()
+  gt_lengths[:, :3, 3] = t / t_norm * g_norm
+  gt_directions[:, :3, 3] = g / g_norm * t_norm
+  ate = lambda p: protocols.score_trajectory(p, gt, snippet_length=snippet_length,
+                                             with_baselines=False)['ate_mean']
+  return float(np.degrees(np.median(np.arccos(cosine)))), ate(gt_lengths), ate(gt_directions)
+
+
 def trajectory_rows(poses, sequences, snippet_length: int) -> list[str]:
   """eval.py's snippet ATE of each sequence's :func:`sequence_poses`, with the constant
-  forward motion's beside it."""
+  forward motion's beside it, and its :func:`translation_parts`."""
   rows = []
   for k, (seq_poses, seq) in enumerate(zip(poses, sequences), start=1):
-    summary = protocols.score_trajectory(seq_poses, synthetic.relative_poses(seq.cam_to_world),
-                                         snippet_length=snippet_length)
+    gt = synthetic.relative_poses(seq.cam_to_world)
+    summary = protocols.score_trajectory(seq_poses, gt, snippet_length=snippet_length)
+    angle, with_lengths, with_directions = translation_parts(seq_poses, gt, snippet_length)
     rows.append(f'  trajectory {k}: ATE {summary["ate_mean"]:.4f} (constant forward '
                 f'{summary["baselines"]["constant_forward"]["ate_mean"]:.4f})')
+    rows.append(f'    translation direction error median {angle:.1f} deg; ATE with the GT\'s '
+                f'lengths {with_lengths:.4f}, with the GT\'s directions {with_directions:.4f}')
   return rows
 
 
@@ -143,8 +169,11 @@ def main(argv: list[str] | None = None) -> None:
   parser.add_argument('--every', type=int, default=10, help='frame stride (10)')
   parser.add_argument('--reloc3r_checkpoint', default='',
                       help='also score this zero-shot Reloc3r on the trajectories')
+  parser.add_argument('--data_root', default='',
+                      help='the synthetic set to score (default: the config\'s data.root)')
   args = parser.parse_args(argv)
   config = foundation.load_config(args.config)
+  config.data.root = args.data_root or config.data.root
   sequences = foundation.load_sequences(config.data.root, args.split, config.data.height,
                                         config.data.width)
   images = np.concatenate([s.frames[::args.every] for s in sequences])

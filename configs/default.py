@@ -68,8 +68,9 @@ def get_config() -> ml_collections.ConfigDict:
   # Used when dataset == 'synthetic' and the root holds no data yet, rendered at data.height x
   # data.width (docs/data.md). domain: endoscope (tissue, SCARED K) | foundation (generic
   # textures, varied field of view; e.g. 12 sequences x 80 frames).
+  # held_out_frames: frames of the val and test sequences (0 = frames).
   c.data.synthetic = ml_collections.ConfigDict({
-      'domain': 'endoscope', 'sequences': 8, 'frames': 150, 'seed': 0,
+      'domain': 'endoscope', 'sequences': 8, 'frames': 150, 'held_out_frames': 0, 'seed': 0,
   })
 
   # ---------------------------------------------------------------- model

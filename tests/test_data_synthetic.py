@@ -53,6 +53,34 @@ def test_layout_splits_and_gt_files(root):
   np.testing.assert_allclose(c[0] @ rel[0] @ rel[1], c[2], atol=1e-4)
 
 
+def test_held_out_sequences_can_be_longer_with_the_same_start(tmp_path):
+  """held_out_frames lengthens the val and test sequences alone: their split lines and
+  trajectory files cover the longer sequences, their first poses are those of the shorter
+  rendering, and the training sequences are the same files."""
+  size = dict(seed=0, height=24, width=30, workers=1)
+  synthetic.generate(tmp_path / 'short', sequences=4, frames=5, **size)
+  meta = synthetic.generate(tmp_path / 'long', sequences=4, frames=5, held_out_frames=9, **size)
+  assert meta['frames'] == 5 and meta['held_out_frames'] == 9
+  assert meta['lines'] == {'train': 6, 'val': 7, 'test': 7, 'pose_sequences': 2}
+  long_root, short_root = tmp_path / 'long', tmp_path / 'short'
+  read = lambda root, role: splits.read_split(root / 'splits' / f'{role}_files.txt')
+  assert {l.folder for l in read(long_root, 'train')} == {'dataset1/keyframe1', 'dataset2/keyframe1'}
+  assert [l.frame for l in read(long_root, 'test')] == list(range(2, 9))
+  assert ((long_root / 'splits' / 'train_files.txt').read_text()
+          == (short_root / 'splits' / 'train_files.txt').read_text())
+  for k, folder in ((1, 'dataset4/keyframe1'), (2, 'dataset3/keyframe1')):
+    trajectory = splits.read_split(long_root / 'splits' / f'test_files_sequence{k}.txt')
+    assert [l.frame for l in trajectory] == list(range(1, 9)) and trajectory[0].folder == folder
+    assert np.load(long_root / 'splits' / f'gt_poses_sq{k}.npz')['data'].shape == (8, 4, 4)
+    poses = lambda root: np.load(synthetic.poses_path(root, folder))['cam_to_world']
+    assert poses(long_root).shape == (9, 4, 4)
+    np.testing.assert_array_equal(poses(long_root)[:5], poses(short_root))
+  for n in (1, 5):
+    image = lambda root: (scared.image_path(root, 'dataset2/keyframe1', n)).read_bytes()
+    assert image(long_root) == image(short_root)
+  assert not scared.image_path(long_root, 'dataset2/keyframe1', 6).exists()
+
+
 def test_frames_depth_and_pose_agree_geometrically(root):
   """Warping frame n+1 into frame n with GT depth, K and GT pose reproduces frame n."""
   folder, n = 'dataset2/keyframe1', 3
@@ -258,10 +286,12 @@ def test_a_set_from_another_generator_version_or_domain_is_refused(root, tmp_pat
   (tmp_path / synthetic.METADATA).write_text(json.dumps({**meta, 'version': 2}))
   config = ml_collections.ConfigDict({
       'root': str(tmp_path), 'height': 256, 'width': 320,
-      'synthetic': {'domain': 'endoscope', 'sequences': 3, 'frames': 6, 'seed': 0}})
+      'synthetic': {'domain': 'endoscope', 'sequences': 3, 'frames': 6, 'held_out_frames': 0,
+                    'seed': 0}})
   with pytest.raises(DataError, match='version 2 of the synthetic generator') as info:
     synthetic.ensure(config)
-  assert f'--out {tmp_path} --domain endoscope --sequences 3 --frames 6' in str(info.value)
+  assert (f'--out {tmp_path} --domain endoscope --sequences 3 --frames 6 --held_out_frames 6'
+          in str(info.value))
   config.root = str(root)
   assert synthetic.ensure(config) == root
   config.synthetic.domain = 'foundation'

@@ -37,7 +37,8 @@ maps camera-(n+1) coordinates into camera n — what the pose network returns fo
 (view1 = frame n, view2 = frame n+1) (docs/data.md, StereoMIS).
 
   python -m endofast3r_jax.data.synthetic --out DIR [--domain endoscope|foundation]
-      [--sequences S] [--frames F] [--seed N] [--height H --width W]
+      [--sequences S] [--frames F] [--held_out_frames F_val_test] [--seed N]
+      [--height H --width W]
   python -m endofast3r_jax.data.synthetic stats --root DIR [--split test]
 """
 
@@ -656,14 +657,23 @@ def split_roles(sequences: int) -> dict[str, list[int]]:
   return {'train': list(range(1, sequences - 1)), 'val': [sequences - 1], 'test': [sequences]}
 
 
-def _write_splits(out: pathlib.Path, sequences: int, frames: int) -> dict[str, int]:
+def sequence_frames(sequences: int, frames: int, held_out_frames: int | None) -> list[int]:
+  """Frames of each sequence (1-based order): ``held_out_frames`` (default ``frames``) for the
+  val and test sequences, ``frames`` for the others."""
   roles = split_roles(sequences)
-  inner = range(2, frames)  # lines need frames n - 1 and n + 1
-  stride = EVAL_STRIDE if frames > 10 * EVAL_STRIDE else 1
+  held_out = set(roles['val'] + roles['test']) - set(roles['train'])
+  return [held_out_frames or frames if s in held_out else frames
+          for s in range(1, sequences + 1)]
+
+
+def _write_splits(out: pathlib.Path, frames: list[int]) -> dict[str, int]:
+  roles = split_roles(len(frames))
+  inner = lambda s: range(2, frames[s - 1])  # lines need frames n - 1 and n + 1
+  every = lambda s: inner(s)[::EVAL_STRIDE if frames[s - 1] > 10 * EVAL_STRIDE else 1]
   lines = {
-      'train': [(sequence_folder(s), n, 'l') for s in roles['train'] for n in inner],
-      'val': [(sequence_folder(s), n, 'l') for s in roles['val'] for n in inner[::stride]],
-      'test': [(sequence_folder(s), n, 'l') for s in roles['test'] for n in inner[::stride]],
+      'train': [(sequence_folder(s), n, 'l') for s in roles['train'] for n in inner(s)],
+      'val': [(sequence_folder(s), n, 'l') for s in roles['val'] for n in every(s)],
+      'test': [(sequence_folder(s), n, 'l') for s in roles['test'] for n in every(s)],
   }
   split_dir = out / 'splits'
   for role, rows in lines.items():
@@ -673,7 +683,7 @@ def _write_splits(out: pathlib.Path, sequences: int, frames: int) -> dict[str, i
   for k, s in enumerate(pose_sequences, start=1):
     folder = sequence_folder(s)
     splits_lib.write_split(split_dir / f'test_files_sequence{k}.txt',
-                           [(folder, n, 'l') for n in range(1, frames)])
+                           [(folder, n, 'l') for n in range(1, frames[s - 1])])
     poses = np.load(poses_path(out, folder))['cam_to_world']
     np.savez(split_dir / f'gt_poses_sq{k}.npz', data=relative_poses(poses))
   test = splits_lib.read_split(split_dir / 'test_files.txt')
@@ -684,17 +694,23 @@ def _write_splits(out: pathlib.Path, sequences: int, frames: int) -> dict[str, i
 
 def generate(out_dir: str | os.PathLike[str], sequences: int, frames: int, seed: int,
              height: int = 256, width: int = 320, workers: int | None = None,
-             domain: str = 'endoscope') -> dict:
-  """Renders ``sequences`` × ``frames`` frames of ``domain`` into ``out_dir``; returns the
-  metadata written."""
-  if sequences < 1 or frames < 3:
-    raise ValueError(f'need at least 1 sequence of 3 frames, got {sequences} x {frames}')
+             domain: str = 'endoscope', held_out_frames: int | None = None) -> dict:
+  """Renders ``sequences`` × ``frames`` frames of ``domain`` into ``out_dir``, the val and test
+  sequences ``held_out_frames`` long if given; returns the metadata written.
+
+  A sequence's scene and camera path depend on the seed and its index alone, so a longer
+  rendering starts with the same poses; its texture draw follows its length.
+  """
+  if sequences < 1 or frames < 3 or (held_out_frames is not None and held_out_frames < 3):
+    raise ValueError(f'need at least 1 sequence of 3 frames, got {sequences} x {frames} '
+                     f'(held out: {held_out_frames})')
   if domain not in DOMAINS:
     raise ValueError(f'unknown domain {domain!r}; one of {sorted(DOMAINS)}')
   out = pathlib.Path(out_dir)
   out.mkdir(parents=True, exist_ok=True)
   workers = workers or min(sequences, os.cpu_count() or 1)
-  args = [(str(out), s, frames, seed, height, width, domain) for s in range(1, sequences + 1)]
+  lengths = sequence_frames(sequences, frames, held_out_frames)
+  args = [(str(out), s, n, seed, height, width, domain) for s, n in enumerate(lengths, start=1)]
   if workers > 1:
     # spawn, not fork: the caller may be a training process with JAX's threads running.
     context = multiprocessing.get_context('spawn')
@@ -702,8 +718,9 @@ def generate(out_dir: str | os.PathLike[str], sequences: int, frames: int, seed:
       scenes = list(pool.map(_render_sequence, *zip(*args)))
   else:
     scenes = [_render_sequence(*a) for a in args]
-  counts = _write_splits(out, sequences, frames)
+  counts = _write_splits(out, lengths)
   meta = {'version': VERSION, 'domain': domain, 'sequences': sequences, 'frames': frames,
+          'held_out_frames': held_out_frames or frames,
           'seed': seed, 'height': height, 'width': width, 'depth_scale': DEPTH_SCALE,
           'units': 'mm', 'roles': split_roles(sequences), 'lines': counts, 'scenes': scenes}
   (out / METADATA).write_text(json.dumps(meta, indent=2))
@@ -733,14 +750,15 @@ def ensure(data_cfg) -> pathlib.Path:
   s = data_cfg.synthetic
   if not is_generated(root):
     generate(root, s.sequences, s.frames, s.seed, data_cfg.height, data_cfg.width,
-             domain=s.domain)
+             domain=s.domain, held_out_frames=s.held_out_frames or None)
     return root
   path = root / METADATA
   meta = read_metadata(root)
   version, domain = meta.get('version'), meta.get('domain')
   regenerate = (f'Delete {root} and regenerate it: python -m endofast3r_jax.data.synthetic '
                 f'--out {root} --domain {s.domain} --sequences {s.sequences} --frames '
-                f'{s.frames} --seed {s.seed} --height {data_cfg.height} --width {data_cfg.width}')
+                f'{s.frames} --held_out_frames {s.held_out_frames or s.frames} --seed {s.seed} '
+                f'--height {data_cfg.height} --width {data_cfg.width}')
   if version != VERSION:
     raise DataError(f'{path}: written by version {version} of the synthetic generator; this '
                     f'code reads version {VERSION}. {regenerate}')
@@ -829,6 +847,8 @@ def _generate_main(argv: Sequence[str]) -> None:
                       help='number of sequences (endoscope 8, foundation 12)')
   parser.add_argument('--frames', type=int, default=None,
                       help='frames per sequence (endoscope 150, foundation 80)')
+  parser.add_argument('--held_out_frames', type=int, default=None,
+                      help='frames of the val and test sequences (default: --frames)')
   parser.add_argument('--seed', type=int, default=0, help='random seed (0)')
   parser.add_argument('--height', type=int, default=256)
   parser.add_argument('--width', type=int, default=320)
@@ -839,8 +859,9 @@ def _generate_main(argv: Sequence[str]) -> None:
   sequences, frames = args.sequences or sequences, args.frames or frames
   start = time.perf_counter()
   meta = generate(args.out, sequences, frames, args.seed, args.height, args.width,
-                  args.workers, args.domain)
-  print(f'wrote {sequences} x {frames} {args.domain} frames of {args.height}x{args.width} to '
+                  args.workers, args.domain, args.held_out_frames)
+  held_out = f' (val and test {meta["held_out_frames"]})' if args.held_out_frames else ''
+  print(f'wrote {sequences} x {frames}{held_out} {args.domain} frames of {args.height}x{args.width} to '
         f'{args.out} in {time.perf_counter() - start:.1f} s; lines {meta["lines"]}')
 
 

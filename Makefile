@@ -30,7 +30,8 @@ install: $(VENV)/.installed
 install-dev: $(VENV)/.installed-dev
 
 $(DATA_DIR)/synthetic.json: | $(VENV)/.installed
-	$(PY) -m endofast3r_jax.data.synthetic --domain endoscope --out $(DATA_DIR) $(SIZE)
+	$(PY) -m endofast3r_jax.data.synthetic --domain endoscope --out $(DATA_DIR) $(SIZE) \
+	  --held_out_frames 450
 
 $(FOUNDATION_DATA)/synthetic.json: | $(VENV)/.installed
 	$(PY) -m endofast3r_jax.data.synthetic --domain foundation --out $(FOUNDATION_DATA) $(SIZE)

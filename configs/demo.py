@@ -9,7 +9,8 @@ partition: the backbones stay frozen; DoMoRA, the DPT neck and head, Reloc3r's p
 dec_norm and the fresh Reloc3rX head train. The flow nets have no small checkpoint and start
 from random weights (``model.allow_random_init``). ::
 
-    python -m endofast3r_jax.data.synthetic --out data/endoscope --height 128 --width 160
+    python -m endofast3r_jax.data.synthetic --out data/endoscope --height 128 --width 160 \
+        --held_out_frames 450
     python train.py --config configs/demo.py --workdir runs/demo
     python eval.py --config configs/demo.py --checkpoint runs/demo \
         --dav2_checkpoint endofast3r_jax/data/foundation/depth_anything_v2_mini.safetensors \
@@ -34,6 +35,9 @@ def get_config():
   config.data.width = 160
   config.data.num_workers = 2
   config.data.synthetic.domain = 'endoscope'
+  # The val and test sequences, which are also the pose-test trajectories, are 450 frames long
+  # (SCARED's: 410 and 833); over 150, one trajectory's lead or lag says little (docs/data.md).
+  config.data.synthetic.held_out_frames = 450
   config.model.allow_random_init = True  # the flow nets only
   config.model.depth.checkpoint = str(FOUNDATION / 'depth_anything_v2_mini.safetensors')
   config.model.pose.checkpoint = str(FOUNDATION / 'reloc3r_mini.safetensors')

@@ -19,10 +19,15 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+from endofast3r_jax import xla_cpu  # noqa: E402  pylint: disable=wrong-import-position
 
-# name -> XLA_FLAGS. 'ynnpack' is jaxlib's default: YNNPACK fusions for dots and convolutions.
+# name -> XLA_FLAGS. 'ynnpack' is jaxlib's default: YNNPACK fusions for dots and convolutions;
+# 'ynnpack-dot+eigen-conv' is the entry points' (endofast3r_jax/xla_cpu.py), which the two
+# inference scripts apply when XLA_FLAGS leaves the YNNPACK fusions unset.
 CANDIDATES = {
-    'ynnpack': '',
+    'ynnpack': '--xla_cpu_experimental_ynn_fusion_type=individual_dot,individual_convolution',
+    'ynnpack-dot+eigen-conv': xla_cpu.CONVOLUTIONS_THROUGH_EIGEN,
     'eigen': '--xla_cpu_experimental_ynn_fusion_type=',
     'onednn-dot+ynnpack-conv': ('--xla_cpu_experimental_ynn_fusion_type=individual_convolution '
                                 '--xla_cpu_use_onednn=true '

@@ -22,7 +22,11 @@ import torch
 import transformers
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from endofast3r_jax import xla_cpu  # noqa: E402
 from endofast3r_jax.pretrained import depth_anything_v2  # noqa: E402
+
+# What the entry points run with: convolutions through Eigen (endofast3r_jax/xla_cpu.py).
+xla_cpu.apply_defaults()
 
 
 def _hf_small() -> transformers.DepthAnythingForDepthEstimation:

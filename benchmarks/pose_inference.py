@@ -20,6 +20,10 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from endofast3r_jax import xla_cpu  # noqa: E402
+
+# What the entry points run with: convolutions through Eigen (endofast3r_jax/xla_cpu.py).
+xla_cpu.apply_defaults()
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402

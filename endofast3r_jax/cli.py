@@ -1,5 +1,6 @@
 """What the entry points share (``train.py``, ``eval.py``, ``python -m endofast3r_jax.predict``):
-the ``--debug`` and ``--verbose`` flags, quiet logging, and user errors without a traceback.
+the ``--debug`` and ``--verbose`` flags, quiet logging, user errors without a traceback, and
+the XLA:CPU default of :mod:`endofast3r_jax.xla_cpu`.
 
     cli.run(main)   # instead of absl's app.run(main)
 """
@@ -13,6 +14,7 @@ import sys
 from absl import app
 from absl import flags
 
+from endofast3r_jax import xla_cpu
 from endofast3r_jax.errors import UserError
 
 _DEBUG = flags.DEFINE_bool(
@@ -47,8 +49,9 @@ def report_user_error(error: UserError) -> None:
 
 
 def run(main: Callable[[list[str]], None]) -> None:
-  """``app.run(main)``; a :class:`UserError` ends the program with its message and status 1
-  (its traceback too with ``--debug``)."""
+  """``app.run(main)`` with :func:`xla_cpu.apply_defaults` first; a :class:`UserError` ends the
+  program with its message and status 1 (its traceback too with ``--debug``)."""
+  xla_cpu.apply_defaults()
 
   def guarded(argv: list[str]) -> None:
     configure_logging(_VERBOSE.value)

@@ -52,16 +52,18 @@ for dy in range(3):
     ref_conv += padded[:, dy:dy + 32, dx:dx + 40] @ k[dy, dx]
 np.testing.assert_allclose(dot(x, w), x.astype(np.float64) @ w, rtol=1e-4, atol=1e-4)
 np.testing.assert_allclose(conv(img, k), ref_conv, rtol=1e-4, atol=1e-4)
-hlo = dot.lower(x, w).compile().as_text() + conv.lower(img, k).compile().as_text()
-print('ynn' if 'ynn_fusion' in hlo else '', 'onednn' if 'onednn_fusion' in hlo else '')
+library = lambda hlo: ('ynnpack' if 'ynn_fusion' in hlo else 'onednn' if 'onednn_fusion' in hlo
+                       else 'eigen')
+print('dot:' + library(dot.lower(x, w).compile().as_text()),
+      'conv:' + library(conv.lower(img, k).compile().as_text()))
 '''
 
 
-@pytest.mark.parametrize('name', ['ynnpack', 'eigen', 'onednn-dot+ynnpack-conv',
-                                  'onednn-dot+eigen-conv'])
+@pytest.mark.parametrize('name', ['ynnpack', 'ynnpack-dot+eigen-conv', 'eigen',
+                                  'onednn-dot+ynnpack-conv', 'onednn-dot+eigen-conv'])
 def test_every_cpu_library_candidate_takes_effect_and_computes_right(name, subprocess_env):
   """Each of benchmarks/cpu_backends.py's XLA_FLAGS sets gives the numpy dot and convolution,
-  through the library it names (so a renamed or ignored flag fails here)."""
+  through the libraries it names (so a renamed or ignored flag fails here)."""
   import subprocess  # pylint: disable=g-import-not-at-top
   import sys  # pylint: disable=g-import-not-at-top
   from benchmarks import cpu_backends  # pylint: disable=g-import-not-at-top
@@ -71,6 +73,38 @@ def test_every_cpu_library_candidate_takes_effect_and_computes_right(name, subpr
   done = subprocess.run([sys.executable, '-c', _LIBRARY_PROBE], env=env, capture_output=True,
                         text=True, check=False)
   assert done.returncode == 0, done.stderr[-2000:]
-  used = set(done.stdout.split())
-  assert used == {'eigen': set(), 'ynnpack': {'ynn'}, 'onednn-dot+eigen-conv': {'onednn'},
-                  'onednn-dot+ynnpack-conv': {'ynn', 'onednn'}}[name], done.stdout
+  dot, conv = name.split('-dot+') if '-dot+' in name else (name, name)
+  assert done.stdout.split() == [f'dot:{dot}', f'conv:{conv.removesuffix("-conv")}'], done.stdout
+
+
+def test_entry_points_run_convolutions_through_eigen_and_dots_through_ynnpack(subprocess_env):
+  """cli.run (train.py, eval.py, predict) starts JAX with xla_cpu's default: the probe's
+  convolution compiles to Eigen, its dot to YNNPACK; a user's own YNNPACK setting is kept."""
+  import subprocess  # pylint: disable=g-import-not-at-top
+  import sys  # pylint: disable=g-import-not-at-top
+  env = dict(subprocess_env)
+  for optimising_off in ('JAX_DISABLE_MOST_OPTIMIZATIONS', 'JAX_COMPILATION_CACHE_DIR'):
+    env.pop(optimising_off)
+  entry_point = ('from endofast3r_jax import cli\n'
+                 'def main(argv):\n' + ''.join(f'  {line}\n' for line in _LIBRARY_PROBE.splitlines())
+                 + 'cli.run(main)\n')
+  run = lambda flags: subprocess.run(
+      [sys.executable, '-c', entry_point], env=dict(env, XLA_FLAGS=flags), capture_output=True,
+      text=True, check=False)
+  done = run('')
+  assert done.returncode == 0, done.stderr[-2000:]
+  assert done.stdout.split() == ['dot:ynnpack', 'conv:eigen'], done.stdout
+  done = run('--xla_cpu_experimental_ynn_fusion_type=individual_dot,individual_convolution')
+  assert done.stdout.split() == ['dot:ynnpack', 'conv:ynnpack'], done.stderr[-2000:]
+
+
+def test_apply_defaults_adds_the_convolution_flag_once():
+  from endofast3r_jax import xla_cpu  # pylint: disable=g-import-not-at-top
+  environ = {'XLA_FLAGS': '--xla_force_host_platform_device_count=2'}
+  assert xla_cpu.apply_defaults(environ) == (
+      '--xla_force_host_platform_device_count=2 '
+      '--xla_cpu_experimental_ynn_fusion_type=-individual_convolution')
+  assert xla_cpu.apply_defaults(environ) == environ['XLA_FLAGS']
+  assert xla_cpu.apply_defaults({}) == '--xla_cpu_experimental_ynn_fusion_type=-individual_convolution'
+  mine = {'XLA_FLAGS': '--xla_cpu_experimental_ynn_fusion_type='}
+  assert xla_cpu.apply_defaults(mine) == '--xla_cpu_experimental_ynn_fusion_type=' == mine['XLA_FLAGS']

@@ -1,0 +1,34 @@
+"""The XLA:CPU setting the entry points start with: convolutions through Eigen, not YNNPACK.
+
+jaxlib 0.10 hands both dots and convolutions to YNNPACK by default. YNNPACK's dots are the
+fastest this jaxlib has, but its convolutions are several times slower than Eigen's on the
+shapes these networks use, the gradients most of all (docs/training.md, "CPU kernel
+libraries"). ``train.py``, ``eval.py`` and ``python -m endofast3r_jax.predict`` therefore
+remove YNNPACK's convolution fusion (``cli.run`` calls :func:`apply_defaults`); the dots stay
+with YNNPACK. GPU and TPU ignore the flag.
+
+A user's own ``XLA_FLAGS`` that sets ``--xla_cpu_experimental_ynn_fusion_type`` wins; for
+jaxlib's default, pass ``XLA_FLAGS=--xla_cpu_experimental_ynn_fusion_type=individual_dot,individual_convolution``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import MutableMapping
+import os
+
+FUSION_TYPE_FLAG = 'xla_cpu_experimental_ynn_fusion_type'
+CONVOLUTIONS_THROUGH_EIGEN = f'--{FUSION_TYPE_FLAG}=-individual_convolution'
+
+
+def apply_defaults(environ: MutableMapping[str, str] = os.environ) -> str:
+  """Adds :data:`CONVOLUTIONS_THROUGH_EIGEN` to ``XLA_FLAGS`` unless that names the YNNPACK
+  fusion setting already; returns the resulting ``XLA_FLAGS``.
+
+  XLA reads the variable when JAX creates its CPU client, so call this before the first
+  computation (importing JAX is fine).
+  """
+  flags = environ.get('XLA_FLAGS', '')
+  if FUSION_TYPE_FLAG not in flags:
+    flags = f'{flags} {CONVOLUTIONS_THROUGH_EIGEN}'.strip()
+    environ['XLA_FLAGS'] = flags
+  return flags

@@ -11,9 +11,7 @@ tokens, 3 heads of 32, batch 24). Reports medians in ms and torch / JAX.
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
-import time
 from pathlib import Path
 
 import jax
@@ -22,6 +20,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from benchmarks import timing  # noqa: E402
 from endofast3r_jax.models import attention  # noqa: E402
 
 SIZES = {  # name: (batch, tokens, heads, head_dim)
@@ -30,16 +29,6 @@ SIZES = {  # name: (batch, tokens, heads, head_dim)
     'DA V2 Small, batch 4': (4, 415, 6, 64),
     'demo Reloc3r, 24 views': (24, 80, 3, 32),
 }
-
-
-def _median_ms(fn, repeats: int) -> float:
-  fn()
-  times = []
-  for _ in range(repeats):
-    start = time.perf_counter()
-    fn()
-    times.append(time.perf_counter() - start)
-  return 1e3 * statistics.median(times)
 
 
 def main() -> None:
@@ -59,15 +48,15 @@ def main() -> None:
     for fn in (jax.nn.dot_product_attention, attention.dot_product_attention):
       forward = jax.jit(fn)
       grad = jax.jit(jax.grad(lambda q, k, v, fn=fn: jnp.sum(fn(q, k, v) * w), argnums=(0, 1, 2)))
-      row.append((_median_ms(lambda: forward(q, k, v).block_until_ready(), args.repeats),
-                  _median_ms(lambda: jax.block_until_ready(grad(q, k, v)), args.repeats)))
+      row.append((timing.median_ms(lambda: forward(q, k, v).block_until_ready(), args.repeats),
+                  timing.median_ms(lambda: jax.block_until_ready(grad(q, k, v)), args.repeats)))
     tq, tk, tv = (torch.from_numpy(t).transpose(1, 2).contiguous() for t in (q, k, v))
     tw = torch.from_numpy(w).transpose(1, 2)
     sdpa = torch.nn.functional.scaled_dot_product_attention
     with torch.inference_mode():
-      torch_fwd = _median_ms(lambda: sdpa(tq, tk, tv), args.repeats)
+      torch_fwd = timing.median_ms(lambda: sdpa(tq, tk, tv), args.repeats)
     leaves = [t.clone().requires_grad_() for t in (tq, tk, tv)]
-    torch_grad = _median_ms(
+    torch_grad = timing.median_ms(
         lambda: torch.autograd.grad((sdpa(*leaves) * tw).sum(), leaves), args.repeats)
     (nn_fwd, nn_grad), (our_fwd, our_grad) = row
     print(f'{name:>24} | {nn_fwd:10.2f} {our_fwd:9.2f} {torch_fwd:9.2f} {torch_fwd / our_fwd:10.2f} | '

@@ -3,8 +3,8 @@
 The shapes are those of the flow nets (AF-SfMLearner's ResNet-18 encoder and U-Net decoder) at
 the demo's 128x160 and the paper's 256x320, and of DA V2 Small's DPT head, NHWC, float32, each
 padded as the network pads it: the decoders' ``Conv3x3`` reflection-pads and then convolves
-'VALID', the others pad with zeros inside the convolution. JAX runs jitted and warmed up, under whatever ``XLA_FLAGS`` the process has: the entry
-points' default (convolutions through Eigen, ``endofast3r_jax/xla_cpu.py``) unless they set the
+'VALID', the others pad with zeros inside the convolution. JAX runs jitted and warmed up,
+under whatever ``XLA_FLAGS`` the process has: the entry points' default (convolutions through Eigen, ``endofast3r_jax/xla_cpu.py``) unless they set the
 YNNPACK fusions themselves. Compare the libraries in two runs:
 
     python benchmarks/convolution.py
@@ -16,12 +16,11 @@ from __future__ import annotations
 
 import argparse
 import os
-import statistics
 import sys
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from benchmarks import timing  # noqa: E402
 from endofast3r_jax import xla_cpu  # noqa: E402
 
 xla_cpu.apply_defaults()
@@ -54,16 +53,6 @@ def _torch_conv(x, w, padding: str):
   return torch.nn.functional.conv2d(x, w, padding=1)
 
 
-def _median_ms(fn, repeats: int) -> float:
-  fn()
-  times = []
-  for _ in range(repeats):
-    start = time.perf_counter()
-    fn()
-    times.append(time.perf_counter() - start)
-  return 1e3 * statistics.median(times)
-
-
 def main() -> None:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument('--repeats', type=int, default=5)
@@ -72,8 +61,8 @@ def main() -> None:
   forward = jax.jit(_conv, static_argnums=2)
   gradient = jax.jit(jax.grad(lambda x, w, p: _conv(x, w, p).sum(), argnums=(0, 1)),
                      static_argnums=2)
-  print(f'{"shape B,H,W,Cin->Cout, pad":>32} | {"fwd ms jax / torch":>20} | {"grad ms jax / torch":>20}'
-        f' | {"jax fwd GFLOP/s":>15}')
+  print(f'{"shape B,H,W,Cin->Cout, pad":>32} | {"fwd ms jax / torch":>20} | '
+        f'{"grad ms jax / torch":>20} | {"jax fwd GFLOP/s":>15}')
   rng = np.random.default_rng(0)
   for batch, height, width, c_in, c_out, padding in SHAPES:
     x = rng.standard_normal((batch, height, width, c_in), np.float32)
@@ -94,14 +83,14 @@ def main() -> None:
     def torch_gradient():
       torch.autograd.grad(_torch_conv(xt, wt, padding).sum(), (xt, wt))
 
-    jf = _median_ms(lambda: forward(xj, wj, padding).block_until_ready(), args.repeats)
-    jg = _median_ms(lambda: jax.block_until_ready(gradient(xj, wj, padding)), args.repeats)
-    tf = _median_ms(torch_forward, args.repeats)
-    tg = _median_ms(torch_gradient, args.repeats)
+    jf = timing.median_ms(lambda: forward(xj, wj, padding).block_until_ready(), args.repeats)
+    jg = timing.median_ms(lambda: jax.block_until_ready(gradient(xj, wj, padding)), args.repeats)
+    tf = timing.median_ms(torch_forward, args.repeats)
+    tg = timing.median_ms(torch_gradient, args.repeats)
     flop = 2 * batch * height * width * 9 * c_in * c_out
     shape = f'{batch},{height},{width},{c_in}->{c_out}, {padding}'
-    print(f'{shape:>32} | {jf:8.1f} / {tf:8.1f}   | {jg:8.1f} / {tg:8.1f}   | {flop / jf / 1e6:15.0f}',
-          flush=True)
+    print(f'{shape:>32} | {jf:8.1f} / {tf:8.1f}   | {jg:8.1f} / {tg:8.1f}   | '
+          f'{flop / jf / 1e6:15.0f}', flush=True)
 
 
 if __name__ == '__main__':

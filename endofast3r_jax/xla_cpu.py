@@ -8,7 +8,8 @@ remove YNNPACK's convolution fusion (``cli.run`` calls :func:`apply_defaults`); 
 with YNNPACK. GPU and TPU ignore the flag.
 
 A user's own ``XLA_FLAGS`` that sets ``--xla_cpu_experimental_ynn_fusion_type`` wins; for
-jaxlib's default, pass ``XLA_FLAGS=--xla_cpu_experimental_ynn_fusion_type=individual_dot,individual_convolution``.
+jaxlib's default, pass
+``XLA_FLAGS=--xla_cpu_experimental_ynn_fusion_type=individual_dot,individual_convolution``.
 """
 
 from __future__ import annotations

@@ -134,7 +134,8 @@ def translation_parts(pred: np.ndarray, gt: np.ndarray,
   length and the rotations kept)."""
   pred, gt = pred.astype(np.float64), gt.astype(np.float64)
   t, g = pred[:, :3, 3], gt[:, :3, 3]
-  t_norm, g_norm = np.linalg.norm(t, axis=-1, keepdims=True), np.linalg.norm(g, axis=-1, keepdims=True)
+  t_norm = np.linalg.norm(t, axis=-1, keepdims=True)
+  g_norm = np.linalg.norm(g, axis=-1, keepdims=True)
   cosine = np.clip((t * g).sum(-1, keepdims=True) / (t_norm * g_norm), -1.0, 1.0)
   gt_lengths, gt_directions = pred.copy(), pred.copy()
   gt_lengths[:, :3, 3] = t / t_norm * g_norm

@@ -662,7 +662,7 @@ def sequence_frames(sequences: int, frames: int, held_out_frames: int | None) ->
   val and test sequences, ``frames`` for the others."""
   roles = split_roles(sequences)
   held_out = set(roles['val'] + roles['test']) - set(roles['train'])
-  return [held_out_frames or frames if s in held_out else frames
+  return [(held_out_frames or frames) if s in held_out else frames
           for s in range(1, sequences + 1)]
 
 
@@ -861,8 +861,9 @@ def _generate_main(argv: Sequence[str]) -> None:
   meta = generate(args.out, sequences, frames, args.seed, args.height, args.width,
                   args.workers, args.domain, args.held_out_frames)
   held_out = f' (val and test {meta["held_out_frames"]})' if args.held_out_frames else ''
-  print(f'wrote {sequences} x {frames}{held_out} {args.domain} frames of {args.height}x{args.width} to '
-        f'{args.out} in {time.perf_counter() - start:.1f} s; lines {meta["lines"]}')
+  print(f'wrote {sequences} x {frames}{held_out} {args.domain} frames of '
+        f'{args.height}x{args.width} to {args.out} in {time.perf_counter() - start:.1f} s; '
+        f'lines {meta["lines"]}')
 
 
 def _stats_main(argv: Sequence[str]) -> None:

@@ -27,16 +27,15 @@ import sys
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from endofast3r_jax import xla_cpu  # pylint: disable=g-import-not-at-top,wrong-import-position
+
 # XLA's CPU scheduler optimises for concurrency by default and runs rematerialised forward passes
 # early, next to the originals, so every activation stays alive and --remat saves nothing (full
 # step: 132.7 GiB of temporaries either way). The memory-minimising order makes --remat work on
 # CPU. The flag touches only the CPU backend; it must be set before JAX starts.
 CPU_SCHEDULER_FLAG = '--xla_cpu_enable_concurrency_optimized_scheduler=false'
-if 'xla_cpu_enable_concurrency_optimized_scheduler' not in os.environ.get('XLA_FLAGS', ''):
-  os.environ['XLA_FLAGS'] = f"{os.environ.get('XLA_FLAGS', '')} {CPU_SCHEDULER_FLAG}".strip()
+xla_cpu.add_flag(CPU_SCHEDULER_FLAG)
 # And what the entry points run with: convolutions through Eigen (endofast3r_jax/xla_cpu.py).
-from endofast3r_jax import xla_cpu  # pylint: disable=g-import-not-at-top,wrong-import-position
-
 xla_cpu.apply_defaults()
 
 import jax  # pylint: disable=g-import-not-at-top,wrong-import-position

@@ -21,15 +21,21 @@ FUSION_TYPE_FLAG = 'xla_cpu_experimental_ynn_fusion_type'
 CONVOLUTIONS_THROUGH_EIGEN = f'--{FUSION_TYPE_FLAG}=-individual_convolution'
 
 
-def apply_defaults(environ: MutableMapping[str, str] = os.environ) -> str:
-  """Adds :data:`CONVOLUTIONS_THROUGH_EIGEN` to ``XLA_FLAGS`` unless that names the YNNPACK
-  fusion setting already; returns the resulting ``XLA_FLAGS``.
+def add_flag(flag: str, environ: MutableMapping[str, str] = os.environ) -> str:
+  """Adds ``flag`` (``--name=value``) to ``XLA_FLAGS`` unless that names ``name`` already;
+  returns the resulting ``XLA_FLAGS``.
 
   XLA reads the variable when JAX creates its CPU client, so call this before the first
   computation (importing JAX is fine).
   """
   flags = environ.get('XLA_FLAGS', '')
-  if FUSION_TYPE_FLAG not in flags:
-    flags = f'{flags} {CONVOLUTIONS_THROUGH_EIGEN}'.strip()
+  if flag.lstrip('-').split('=', 1)[0] not in flags:
+    flags = f'{flags} {flag}'.strip()
     environ['XLA_FLAGS'] = flags
   return flags
+
+
+def apply_defaults(environ: MutableMapping[str, str] = os.environ) -> str:
+  """:func:`add_flag` of :data:`CONVOLUTIONS_THROUGH_EIGEN`, unless ``XLA_FLAGS`` sets the
+  YNNPACK fusions itself."""
+  return add_flag(CONVOLUTIONS_THROUGH_EIGEN, environ)

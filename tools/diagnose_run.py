@@ -106,6 +106,12 @@ def sequence_poses(predictor, sequences, batch_size: int) -> list[np.ndarray]:
                                            batch_size=batch_size) for seq in sequences]
 
 
+def translation_cosines(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
+  """Cosine [N] between each predicted and GT translation of relative poses [N, 4, 4]."""
+  t, g = pred[:, :3, 3], gt[:, :3, 3]
+  return (t * g).sum(-1) / (np.linalg.norm(t, axis=-1) * np.linalg.norm(g, axis=-1))
+
+
 def pose_rows(poses, sequences, every: int, depth_ratio: float) -> list[str]:
   """Translation cosine, rotation error and scale agreement on every ``every``-th pair of
   :func:`sequence_poses`."""
@@ -114,7 +120,7 @@ def pose_rows(poses, sequences, every: int, depth_ratio: float) -> list[str]:
     pred = seq_poses[::every]
     gt = synthetic.relative_poses(seq.cam_to_world)[::every].astype(np.float64)
     t, g = pred[:, :3, 3], gt[:, :3, 3]
-    cosines.append((t * g).sum(-1) / (np.linalg.norm(t, axis=-1) * np.linalg.norm(g, axis=-1)))
+    cosines.append(translation_cosines(pred, gt))
     rotation_errors.append(foundation.rotation_error_deg(pred, gt))
     gt_rotations.append(foundation.rotation_error_deg(np.broadcast_to(np.eye(4), gt.shape), gt))
     ratios.append(np.linalg.norm(t, axis=-1) / np.linalg.norm(g, axis=-1))
@@ -136,13 +142,13 @@ def translation_parts(pred: np.ndarray, gt: np.ndarray,
   t, g = pred[:, :3, 3], gt[:, :3, 3]
   t_norm = np.linalg.norm(t, axis=-1, keepdims=True)
   g_norm = np.linalg.norm(g, axis=-1, keepdims=True)
-  cosine = np.clip((t * g).sum(-1, keepdims=True) / (t_norm * g_norm), -1.0, 1.0)
+  angles = np.degrees(np.arccos(np.clip(translation_cosines(pred, gt), -1.0, 1.0)))
   gt_lengths, gt_directions = pred.copy(), pred.copy()
   gt_lengths[:, :3, 3] = t / t_norm * g_norm
   gt_directions[:, :3, 3] = g / g_norm * t_norm
   ate = lambda p: protocols.score_trajectory(p, gt, snippet_length=snippet_length,
                                              with_baselines=False)['ate_mean']
-  return float(np.degrees(np.median(np.arccos(cosine)))), ate(gt_lengths), ate(gt_directions)
+  return float(np.median(angles)), ate(gt_lengths), ate(gt_directions)
 
 
 def trajectory_rows(poses, sequences, snippet_length: int) -> list[str]:

@@ -1,7 +1,9 @@
 """Depth Anything V2 Small inference latency: this Flax port (jit, warmed up) vs transformers.
 
 Both models run on the same CPU in one process, with the same random weights, on raw
-[0, 1] inputs at the Endo-FASt3r size 256x320 (batch 1 and 4). Reports medians and the ratio.
+[0, 1] inputs at the Endo-FASt3r size 256x320 (batch 1 and 4), called in turn (JAX, torch,
+JAX, ...; ``benchmarks/timing.py``). Reports each side's median and the median over rounds of
+torch / JAX.
 
     python3 benchmarks/depth_inference.py [--repeats 10] [--threads N]
 """
@@ -12,7 +14,6 @@ import argparse
 import statistics
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import jax
@@ -22,6 +23,7 @@ import torch
 import transformers
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from benchmarks import timing  # noqa: E402
 from endofast3r_jax import xla_cpu  # noqa: E402
 from endofast3r_jax.pretrained import depth_anything_v2  # noqa: E402
 
@@ -39,16 +41,6 @@ def _hf_small() -> transformers.DepthAnythingForDepthEstimation:
       head_hidden_size=32, reassemble_factors=[4, 2, 1, 0.5], depth_estimation_type='relative',
       max_depth=1)
   return transformers.DepthAnythingForDepthEstimation(config).eval()
-
-
-def _median_seconds(fn, repeats: int) -> float:
-  fn()  # warm-up (and compilation for jit)
-  times = []
-  for _ in range(repeats):
-    start = time.perf_counter()
-    fn()
-    times.append(time.perf_counter() - start)
-  return statistics.median(times)
 
 
 def main() -> None:
@@ -73,11 +65,17 @@ def main() -> None:
   for batch in (1, 4):
     x = np.random.default_rng(0).uniform(0, 1, (batch, 256, 320, 3)).astype(np.float32)
     xj, xt = jnp.asarray(x), torch.from_numpy(x).permute(0, 3, 1, 2).contiguous()
-    flax_s = _median_seconds(lambda: apply(variables, xj).block_until_ready(), args.repeats)
-    with torch.inference_mode():
-      torch_s = _median_seconds(lambda: hf(pixel_values=xt).predicted_depth, args.repeats)
-    print(f'{f"{batch}x256x320":>14} {1e3 * flax_s:12.1f} {1e3 * torch_s:10.1f} '
-          f'{torch_s / flax_s:11.2f}')
+
+    def run_torch():
+      with torch.inference_mode():
+        return hf(pixel_values=xt).predicted_depth
+
+    times = timing.alternating_ms(
+        {'flax': lambda: apply(variables, xj).block_until_ready(), 'torch': run_torch},
+        args.repeats)
+    flax_ms, torch_ms = (statistics.median(times[side]) for side in ('flax', 'torch'))
+    print(f'{f"{batch}x256x320":>14} {flax_ms:12.1f} {torch_ms:10.1f} '
+          f'{timing.median_ratio(times["torch"], times["flax"]):11.2f}')
 
 
 if __name__ == '__main__':

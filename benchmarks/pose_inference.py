@@ -3,7 +3,8 @@
 The reference is mini-dust3r's CroCo blocks wired as Reloc3r with a torch pose head
 (``tests/pose_torch_reference.py``); both run the same random weights in float32, batch 1, at
 400×512 (800 tokens per view; Endo-FASt3r's input). JAX runs jitted and warmed, torch under
-``inference_mode``; the script reports medians and their ratio. The paper quotes 26 ms per
+``inference_mode``, called in turn (JAX, torch, JAX, ...; ``benchmarks/timing.py``); the
+script reports each side's median and the median over rounds of torch / JAX. The paper quotes 26 ms per
 pair on its GPU; this script measures whatever backend JAX and torch find (CPU here).
 
     python3 benchmarks/pose_inference.py                 # real size, 5 timed runs each
@@ -20,6 +21,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from benchmarks import timing  # noqa: E402
 from endofast3r_jax import xla_cpu  # noqa: E402
 
 # What the entry points run with: convolutions through Eigen (endofast3r_jax/xla_cpu.py).
@@ -34,17 +36,6 @@ from endofast3r_jax.models.reloc3r import Reloc3r  # noqa: E402
 from endofast3r_jax.weights.reloc3r import (  # noqa: E402
     convert_reloc3r_state_dict, reloc3r_variables_from_state_dict)
 from tests.pose_torch_reference import TorchReloc3r, randomize_  # noqa: E402
-
-
-def _median_ms(fn, warmup: int, repeats: int) -> tuple[float, list[float]]:
-  for _ in range(warmup):
-    fn()
-  times = []
-  for _ in range(repeats):
-    start = time.perf_counter()
-    fn()
-    times.append(1e3 * (time.perf_counter() - start))
-  return statistics.median(times), times
 
 
 def main() -> None:
@@ -85,14 +76,15 @@ def main() -> None:
   pose_err = float(np.max(np.abs(np.asarray(out['pose']) - ref[2].numpy())))
   print(f'parity: decoder tokens max|Δ|/max|ref| = {err:.2e}, pose max|Δ| = {pose_err:.2e}')
 
-  jax_ms, jax_all = _median_ms(lambda: jax.block_until_ready(apply(variables, *jax_views)),
-                               args.warmup, args.repeats)
-
   def run_torch():
     with torch.inference_mode():
       torch_model(*torch_views)
 
-  torch_ms, torch_all = _median_ms(run_torch, args.warmup, args.repeats)
+  times = timing.alternating_ms(
+      {'jax': lambda: jax.block_until_ready(apply(variables, *jax_views)), 'torch': run_torch},
+      args.repeats, warmup=args.warmup)
+  jax_all, torch_all = times['jax'], times['torch']
+  jax_ms, torch_ms = statistics.median(jax_all), statistics.median(torch_all)
   device = jax.devices()[0]
   print(f'pair {args.height}x{args.width}, head {args.head}, {args.enc_depth}+{args.dec_depth} '
         f'blocks, batch 1, float32')
@@ -100,7 +92,8 @@ def main() -> None:
         f'runs {[round(t, 1) for t in jax_all]}')
   print(f'torch (cpu, {torch.get_num_threads()} threads): median {torch_ms:8.1f} ms  '
         f'runs {[round(t, 1) for t in torch_all]}')
-  print(f'ratio torch / jax = {torch_ms / jax_ms:.2f}x   (paper: 26 ms per pair on its GPU)')
+  print(f'ratio torch / jax = {timing.median_ratio(torch_all, jax_all):.2f}x   '
+        '(median over rounds; paper: 26 ms per pair on its GPU)')
 
 
 if __name__ == '__main__':

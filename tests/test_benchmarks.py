@@ -108,3 +108,26 @@ def test_apply_defaults_adds_the_convolution_flag_once():
   assert xla_cpu.apply_defaults({}) == '--xla_cpu_experimental_ynn_fusion_type=-individual_convolution'
   mine = {'XLA_FLAGS': '--xla_cpu_experimental_ynn_fusion_type='}
   assert xla_cpu.apply_defaults(mine) == '--xla_cpu_experimental_ynn_fusion_type=' == mine['XLA_FLAGS']
+
+
+def test_alternating_timer_takes_the_sides_in_turn_and_ratios_by_round(monkeypatch):
+  """Each round calls every side once, in order; the ratio is the median of the per-round
+  ratios, which a slow spell on both sides of one round leaves alone."""
+  from benchmarks import timing  # pylint: disable=g-import-not-at-top
+  clock, calls = [0.0], []
+  cost = {'jax': [1.0, 1.0, 9.0, 1.0, 1.0, 1.0], 'torch': [2.0, 2.0, 18.0, 2.0, 2.0, 2.0]}
+
+  def side(name):
+    def fn():
+      calls.append(name)
+      clock[0] += cost[name][len([c for c in calls if c == name]) - 1]
+    return fn
+
+  monkeypatch.setattr(timing.time, 'perf_counter', lambda: clock[0])
+  times = timing.alternating_ms({'jax': side('jax'), 'torch': side('torch')}, 5, warmup=1)
+  assert calls == ['jax', 'torch'] * 6
+  assert times == {'jax': [1e3, 9e3, 1e3, 1e3, 1e3], 'torch': [2e3, 18e3, 2e3, 2e3, 2e3]}
+  assert timing.median_ratio(times['torch'], times['jax']) == 2.0
+  assert timing.median_ratio([3.0, 1.0, 5.0], [1.0, 1.0, 1.0]) == 3.0
+  with pytest.raises(ValueError, match='equally long'):
+    timing.median_ratio([1.0], [1.0, 2.0])

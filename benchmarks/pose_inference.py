@@ -4,8 +4,9 @@ The reference is mini-dust3r's CroCo blocks wired as Reloc3r with a torch pose h
 (``tests/pose_torch_reference.py``); both run the same random weights in float32, batch 1, at
 400×512 (800 tokens per view; Endo-FASt3r's input). JAX runs jitted and warmed, torch under
 ``inference_mode``, called in turn (JAX, torch, JAX, ...; ``benchmarks/timing.py``); the
-script reports each side's median and the median over rounds of torch / JAX. The paper quotes 26 ms per
-pair on its GPU; this script measures whatever backend JAX and torch find (CPU here).
+script reports each side's median and the median over rounds of torch / JAX. The paper
+quotes 26 ms per pair on its GPU; this script measures whatever backend JAX and torch find
+(CPU here).
 
     python3 benchmarks/pose_inference.py                 # real size, 5 timed runs each
     python3 benchmarks/pose_inference.py --enc-depth 2 --dec-depth 2 --repeats 3   # quick

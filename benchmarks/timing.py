@@ -25,7 +25,8 @@ def alternating_ms(fns: Mapping[str, Callable[[], object]], repeats: int,
   rounds after ``warmup`` untimed rounds. Each ``fn`` must block until its result is ready.
 
   On a shared machine a slow spell lasts seconds: timed back to back, it lands on one side and
-  flips a ratio. Taken in turn, both sides see it (docs/training.md, "CPU kernel libraries")."""
+  flips a ratio. Taken in turn, both sides see it (docs/training.md, "Timing JAX against torch
+  on a shared machine")."""
   for _ in range(warmup):
     for fn in fns.values():
       fn()

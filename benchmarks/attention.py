@@ -5,12 +5,14 @@ scaled_dot_product_attention, forward and gradient, at the two ViTs' sizes.
 
 Sizes: Reloc3r's ViT-L at 400x512 (800 tokens, 16 heads of 64, the pair's two views), DA V2
 Small at 256x320 (415 tokens, 6 heads of 64, batch 1 and 4) and the demo's largest (80
-tokens, 3 heads of 32, batch 24). Reports medians in ms and torch / JAX.
+tokens, 3 heads of 32, batch 24). The three run in turn (``benchmarks/timing.py``); reports
+medians in ms and the median over rounds of torch / ours.
 """
 
 from __future__ import annotations
 
 import argparse
+import statistics
 import sys
 from pathlib import Path
 
@@ -44,24 +46,32 @@ def main() -> None:
     q, k, v = (rng.standard_normal((batch, tokens, heads, dim)).astype(np.float32)
                for _ in range(3))
     w = rng.standard_normal(q.shape).astype(np.float32)
-    row = []
-    for fn in (jax.nn.dot_product_attention, attention.dot_product_attention):
+    forwards, grads = {}, {}
+    for side, fn in (('jax.nn', jax.nn.dot_product_attention),
+                     ('ours', attention.dot_product_attention)):
       forward = jax.jit(fn)
       grad = jax.jit(jax.grad(lambda q, k, v, fn=fn: jnp.sum(fn(q, k, v) * w), argnums=(0, 1, 2)))
-      row.append((timing.median_ms(lambda: forward(q, k, v).block_until_ready(), args.repeats),
-                  timing.median_ms(lambda: jax.block_until_ready(grad(q, k, v)), args.repeats)))
+      forwards[side] = lambda forward=forward: forward(q, k, v).block_until_ready()
+      grads[side] = lambda grad=grad: jax.block_until_ready(grad(q, k, v))
     tq, tk, tv = (torch.from_numpy(t).transpose(1, 2).contiguous() for t in (q, k, v))
     tw = torch.from_numpy(w).transpose(1, 2)
     sdpa = torch.nn.functional.scaled_dot_product_attention
-    with torch.inference_mode():
-      torch_fwd = timing.median_ms(lambda: sdpa(tq, tk, tv), args.repeats)
     leaves = [t.clone().requires_grad_() for t in (tq, tk, tv)]
-    torch_grad = timing.median_ms(
-        lambda: torch.autograd.grad((sdpa(*leaves) * tw).sum(), leaves), args.repeats)
-    (nn_fwd, nn_grad), (our_fwd, our_grad) = row
-    print(f'{name:>24} | {nn_fwd:10.2f} {our_fwd:9.2f} {torch_fwd:9.2f} {torch_fwd / our_fwd:10.2f} | '
-          f'{nn_grad:11.2f} {our_grad:9.2f} {torch_grad:10.2f} {torch_grad / our_grad:10.2f}')
 
+    def torch_forward():
+      with torch.inference_mode():
+        sdpa(tq, tk, tv)
+
+    forwards['torch'] = torch_forward
+    grads['torch'] = lambda: torch.autograd.grad((sdpa(*leaves) * tw).sum(), leaves)
+    fwd, grd = (timing.alternating_ms(fns, args.repeats) for fns in (forwards, grads))
+    cells = []
+    for times in (fwd, grd):
+      medians = [statistics.median(times[side]) for side in ('jax.nn', 'ours', 'torch')]
+      cells.append(medians + [timing.median_ratio(times['torch'], times['ours'])])
+    (nn_fwd, our_fwd, torch_fwd, fwd_ratio), (nn_grad, our_grad, torch_grad, grad_ratio) = cells
+    print(f'{name:>24} | {nn_fwd:10.2f} {our_fwd:9.2f} {torch_fwd:9.2f} {fwd_ratio:10.2f} | '
+          f'{nn_grad:11.2f} {our_grad:9.2f} {torch_grad:10.2f} {grad_ratio:10.2f}')
 
 if __name__ == '__main__':
   main()

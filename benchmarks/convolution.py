@@ -4,8 +4,9 @@ The shapes are those of the flow nets (AF-SfMLearner's ResNet-18 encoder and U-N
 the demo's 128x160 and the paper's 256x320, and of DA V2 Small's DPT head, NHWC, float32, each
 padded as the network pads it: the decoders' ``Conv3x3`` reflection-pads and then convolves
 'VALID', the others pad with zeros inside the convolution. JAX runs jitted and warmed up,
-under whatever ``XLA_FLAGS`` the process has: the entry points' default (convolutions through Eigen, ``endofast3r_jax/xla_cpu.py``) unless they set the
-YNNPACK fusions themselves. Compare the libraries in two runs:
+in turn with torch (``benchmarks/timing.py``), under whatever ``XLA_FLAGS`` the process has:
+the entry points' default (convolutions through Eigen, ``endofast3r_jax/xla_cpu.py``) unless
+they set the YNNPACK fusions themselves. Compare the libraries in two runs:
 
     python benchmarks/convolution.py
     XLA_FLAGS=--xla_cpu_experimental_ynn_fusion_type=individual_dot,individual_convolution \\
@@ -16,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import statistics
 import sys
 from pathlib import Path
 
@@ -83,10 +85,14 @@ def main() -> None:
     def torch_gradient():
       torch.autograd.grad(_torch_conv(xt, wt, padding).sum(), (xt, wt))
 
-    jf = timing.median_ms(lambda: forward(xj, wj, padding).block_until_ready(), args.repeats)
-    jg = timing.median_ms(lambda: jax.block_until_ready(gradient(xj, wj, padding)), args.repeats)
-    tf = timing.median_ms(torch_forward, args.repeats)
-    tg = timing.median_ms(torch_gradient, args.repeats)
+    fwd = timing.alternating_ms(
+        {'jax': lambda: forward(xj, wj, padding).block_until_ready(), 'torch': torch_forward},
+        args.repeats)
+    grd = timing.alternating_ms(
+        {'jax': lambda: jax.block_until_ready(gradient(xj, wj, padding)),
+         'torch': torch_gradient}, args.repeats)
+    jf, tf, jg, tg = (statistics.median(times[side]) for times in (fwd, grd)
+                      for side in ('jax', 'torch'))
     flop = 2 * batch * height * width * 9 * c_in * c_out
     shape = f'{batch},{height},{width},{c_in}->{c_out}, {padding}'
     print(f'{shape:>32} | {jf:8.1f} / {tf:8.1f}   | {jg:8.1f} / {tg:8.1f}   | '

@@ -12,7 +12,6 @@ medians in ms and the median over rounds of torch / ours.
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
 from pathlib import Path
 
@@ -64,14 +63,15 @@ def main() -> None:
 
     forwards['torch'] = torch_forward
     grads['torch'] = lambda: torch.autograd.grad((sdpa(*leaves) * tw).sum(), leaves)
-    fwd, grd = (timing.alternating_ms(fns, args.repeats) for fns in (forwards, grads))
     cells = []
-    for times in (fwd, grd):
-      medians = [statistics.median(times[side]) for side in ('jax.nn', 'ours', 'torch')]
-      cells.append(medians + [timing.median_ratio(times['torch'], times['ours'])])
+    for fns in (forwards, grads):
+      times = timing.alternating_ms(fns, args.repeats)
+      cells.append((*timing.medians(times).values(),
+                    timing.median_ratio(times['torch'], times['ours'])))
     (nn_fwd, our_fwd, torch_fwd, fwd_ratio), (nn_grad, our_grad, torch_grad, grad_ratio) = cells
     print(f'{name:>24} | {nn_fwd:10.2f} {our_fwd:9.2f} {torch_fwd:9.2f} {fwd_ratio:10.2f} | '
           f'{nn_grad:11.2f} {our_grad:9.2f} {torch_grad:10.2f} {grad_ratio:10.2f}')
+
 
 if __name__ == '__main__':
   main()

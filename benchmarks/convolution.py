@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import statistics
 import sys
 from pathlib import Path
 
@@ -91,8 +90,7 @@ def main() -> None:
     grd = timing.alternating_ms(
         {'jax': lambda: jax.block_until_ready(gradient(xj, wj, padding)),
          'torch': torch_gradient}, args.repeats)
-    jf, tf, jg, tg = (statistics.median(times[side]) for times in (fwd, grd)
-                      for side in ('jax', 'torch'))
+    (jf, tf), (jg, tg) = (timing.medians(times).values() for times in (fwd, grd))
     flop = 2 * batch * height * width * 9 * c_in * c_out
     shape = f'{batch},{height},{width},{c_in}->{c_out}, {padding}'
     print(f'{shape:>32} | {jf:8.1f} / {tf:8.1f}   | {jg:8.1f} / {tg:8.1f}   | '

@@ -11,7 +11,6 @@ torch / JAX.
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
 import tempfile
 from pathlib import Path
@@ -73,8 +72,8 @@ def main() -> None:
     times = timing.alternating_ms(
         {'flax': lambda: apply(variables, xj).block_until_ready(), 'torch': run_torch},
         args.repeats)
-    flax_ms, torch_ms = (statistics.median(times[side]) for side in ('flax', 'torch'))
-    print(f'{f"{batch}x256x320":>14} {flax_ms:12.1f} {torch_ms:10.1f} '
+    median = timing.medians(times)
+    print(f'{f"{batch}x256x320":>14} {median["flax"]:12.1f} {median["torch"]:10.1f} '
           f'{timing.median_ratio(times["torch"], times["flax"]):11.2f}')
 
 

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import shlex
-import statistics
 import sys
 import time
 from pathlib import Path
@@ -85,7 +84,7 @@ def main() -> None:
       {'jax': lambda: jax.block_until_ready(apply(variables, *jax_views)), 'torch': run_torch},
       args.repeats, warmup=args.warmup)
   jax_all, torch_all = times['jax'], times['torch']
-  jax_ms, torch_ms = statistics.median(jax_all), statistics.median(torch_all)
+  jax_ms, torch_ms = timing.medians(times).values()
   device = jax.devices()[0]
   print(f'pair {args.height}x{args.width}, head {args.head}, {args.enc_depth}+{args.dec_depth} '
         f'blocks, batch 1, float32')

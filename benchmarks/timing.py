@@ -27,6 +27,11 @@ def alternating_ms(fns: Mapping[str, Callable[[], object]], repeats: int,
   return times
 
 
+def medians(times: Mapping[str, Sequence[float]]) -> dict[str, float]:
+  """Each side's median of :func:`alternating_ms`'s times."""
+  return {name: statistics.median(side) for name, side in times.items()}
+
+
 def median_ratio(numerator: Sequence[float], denominator: Sequence[float]) -> float:
   """The median over rounds of ``numerator[i] / denominator[i]``: the ratio of two timings
   taken in the same rounds (:func:`alternating_ms`)."""

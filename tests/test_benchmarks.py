@@ -127,6 +127,7 @@ def test_alternating_timer_takes_the_sides_in_turn_and_ratios_by_round(monkeypat
   times = timing.alternating_ms({'jax': side('jax'), 'torch': side('torch')}, 5, warmup=1)
   assert calls == ['jax', 'torch'] * 6
   assert times == {'jax': [1e3, 9e3, 1e3, 1e3, 1e3], 'torch': [2e3, 18e3, 2e3, 2e3, 2e3]}
+  assert timing.medians(times) == {'jax': 1e3, 'torch': 2e3}
   assert timing.median_ratio(times['torch'], times['jax']) == 2.0
   assert timing.median_ratio([3.0, 1.0, 5.0], [1.0, 1.0, 1.0]) == 3.0
   with pytest.raises(ValueError, match='equally long'):

@@ -161,9 +161,9 @@ def test_orbax_logs_only_with_verbose(tmp_path):
   assert 'Restoring checkpoint from' in verbose.stderr and 'read only' in verbose.stderr
 
 
-
 def _save_variables(workdir: pathlib.Path, kernel: np.ndarray) -> None:
-  variables = {'params': {'depth': {'kernel': jax.numpy.asarray(kernel)}, 'pose': {'bias': jax.numpy.zeros(2)}},
+  variables = {'params': {'depth': {'kernel': jax.numpy.asarray(kernel)},
+                          'pose': {'bias': jax.numpy.zeros(2)}},
                'batch_stats': {}}
   ckpt = checkpoint.Checkpointer(str(workdir), keep=1, best_metric='abs_rel', async_save=False)
   ckpt.save(state.create(variables, {'main': optax.sgd(1e-3)}, jax.random.PRNGKey(0)),
@@ -182,12 +182,14 @@ def test_compare_checkpoints_names_the_arrays_that_differ(tmp_path):
   same = _run('tools/compare_checkpoints.py', str(tmp_path / 'a'), str(tmp_path / 'b'))
   assert same.returncode == 0, same.stderr[-2000:]
   assert same.stdout == 'step latest: 2 arrays, 8 values; 0 differ\n' and same.stderr == ''
-  other = _run('tools/compare_checkpoints.py', str(tmp_path / 'a'), str(tmp_path / 'c'), '--step', '0')
+  other = _run('tools/compare_checkpoints.py', str(tmp_path / 'a'), str(tmp_path / 'c'),
+               '--step', '0')
   assert other.returncode == 1, other.stderr[-2000:]
   lines = other.stdout.splitlines()
   assert lines[0] == 'step 0: 2 arrays, 8 values; 1 differ'
   assert lines[1].startswith("  ['params']['depth']['kernel']: max |difference| ")
-  assert float(lines[1].rsplit(' ', 1)[1]) == pytest.approx(float(changed[3] - kernel[3]), rel=1e-2)
+  assert float(lines[1].rsplit(' ', 1)[1]) == pytest.approx(float(changed[3] - kernel[3]),
+                                                           rel=1e-2)
 
 
 CACHED = """

@@ -81,9 +81,9 @@ def test_training_mode_keeps_the_fused_path(rng):
 def test_vit_blocks_take_the_per_head_path_only_outside_training(rng, train):
   from endofast3r_jax.models import croco, dinov2  # pylint: disable=g-import-not-at-top
   x = jnp.asarray(rng.standard_normal((1, 400, 32)), jnp.float32)  # 4 heads: 2.4 MiB of logits
-  positions = croco.patch_positions(20, 20)
-  for block, args in ((croco.EncoderBlock(4), (x, positions)),
-                      (croco.DecoderBlock(4), (x, x, positions, positions)),
+  rope = croco.rope_tables(croco.patch_positions(20, 20), head_dim=8)
+  for block, args in ((croco.EncoderBlock(4), (x, rope)),
+                      (croco.DecoderBlock(4), (x, x, rope, rope)),
                       (dinov2.Attention(4), (x,))):
     params = block.init(jax.random.key(0), *args)
     hlo = jax.jit(lambda p, args: block.apply(p, *args, train=train)).lower(params, args).as_text()

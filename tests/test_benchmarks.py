@@ -132,3 +132,25 @@ def test_alternating_timer_takes_the_sides_in_turn_and_ratios_by_round(monkeypat
   assert timing.median_ratio([3.0, 1.0, 5.0], [1.0, 1.0, 1.0]) == 3.0
   with pytest.raises(ValueError, match='equally long'):
     timing.median_ratio([1.0], [1.0, 2.0])
+
+
+def test_op_profile_sums_each_module_over_its_blocks():
+  """benchmarks/op_profile.py traces a real run and files each op under its Flax module, the
+  block index folded; control flow's spans, which hold their bodies' ops, are left out."""
+  import flax.linen as nn  # pylint: disable=g-import-not-at-top
+  import jax  # pylint: disable=g-import-not-at-top
+  import numpy as np  # pylint: disable=g-import-not-at-top
+  from benchmarks import op_profile  # pylint: disable=g-import-not-at-top
+
+  class Net(nn.Module):
+    @nn.compact
+    def __call__(self, x):
+      for i in range(3):
+        x = nn.Dense(256, name=f'blocks_{i}')(x)
+      return jax.lax.map(lambda row: row * 2.0, x)
+
+  x = np.ones((512, 256), np.float32)
+  variables = Net().init(jax.random.key(0), x)
+  by_source = op_profile.profile(Net().apply, variables, [x], runs=2)
+  assert by_source['Net/blocks_* :: dot_general'] > 0, dict(by_source)
+  assert not [s for s in by_source if 'blocks_0' in s or s.endswith(':: while')], dict(by_source)

@@ -1,6 +1,9 @@
 """RoPE2D: the formula of docs/pose.md, croco's PyTorch RoPE2D and patch positions."""
 
+import jax
+import jax.numpy as jnp
 import numpy as np
+import pytest
 import torch
 
 from endofast3r_jax.models import croco
@@ -56,3 +59,19 @@ def test_rope_preserves_norm_and_relative_positions(rng):
   a = np.sum(rotate(q, 2, 5) * rotate(k, 1, 1))
   b = np.sum(rotate(q, 11, 9) * rotate(k, 10, 5))
   np.testing.assert_allclose(a, b, rtol=1e-4)
+
+
+def test_rope_tables_are_host_constants_not_graph_ops(rng):
+  """The cos/sin are computed once per position on the host: a block's program evaluates no
+  sine or cosine (in the graph, XLA fused them into the rotation, once per head; docs/pose.md)."""
+  x = jnp.asarray(rng.standard_normal((1, 20, 32)), jnp.float32)
+  rope = croco.rope_tables(croco.patch_positions(4, 5), head_dim=8)
+  assert rope[0].shape == rope[1].shape == (1, 20, 1, 8)
+  block = croco.EncoderBlock(4)
+  params = block.init(jax.random.key(0), x, rope)
+  hlo = jax.jit(lambda p, x: block.apply(p, x, rope)).lower(params, x).as_text()
+  assert 'cosine' not in hlo and 'sine' not in hlo
+  with pytest.raises(TypeError, match='host'):
+    jax.jit(lambda pos: croco.rope_tables(pos, 8))(croco.patch_positions(4, 5))
+  with pytest.raises(ValueError, match='do not match'):
+    croco.apply_rope(jnp.zeros((1, 21, 4, 8)), rope)

@@ -31,37 +31,71 @@ def patch_positions(grid_h: int, grid_w: int) -> np.ndarray:
   return np.stack([y.reshape(-1), x.reshape(-1)], axis=-1).astype(np.int32)
 
 
-def _rope_1d(x: jnp.ndarray, pos: jnp.ndarray, base: float) -> jnp.ndarray:
-  """Rotate-half RoPE on the last axis of ``x [B, N, H, D]`` at positions ``pos [B|1, N]``."""
-  dim = x.shape[-1]
-  # inv_freq_k = 1 / base^(2k / dim), computed in float32 as croco's pos_embed.RoPE2D does.
+RopeTables = tuple[jnp.ndarray, jnp.ndarray]  # cos, sin: [B|1, N, 1, head_dim]
+
+
+def _rope_1d_angles(pos: np.ndarray, dim: int, base: float) -> np.ndarray:
+  """Rotate-half RoPE angles ``[B, N, dim]`` at integer positions ``pos [B, N]``, float32."""
+  # inv_freq_k = 1 / base^(2k / dim), in float32 as croco's pos_embed.RoPE2D computes it.
   inv_freq = 1.0 / (base ** (np.arange(0, dim, 2, dtype=np.float32) / np.float32(dim)))
-  angle = pos.astype(jnp.float32)[..., None] * jnp.asarray(inv_freq, jnp.float32)  # [B, N, D/2]
-  angle = jnp.concatenate([angle, angle], axis=-1)[:, :, None, :]  # broadcast over heads
-  cos, sin = jnp.cos(angle).astype(x.dtype), jnp.sin(angle).astype(x.dtype)
-  first, second = jnp.split(x, 2, axis=-1)
-  rotated = jnp.concatenate([-second, first], axis=-1)
-  return x * cos + rotated * sin
+  angle = pos.astype(np.float32)[..., None] * inv_freq
+  return np.concatenate([angle, angle], axis=-1)
 
 
-def rope_2d(x: jnp.ndarray, positions: jnp.ndarray, base: float = ROPE_BASE) -> jnp.ndarray:
-  """CroCo RoPE2D: the first half of each head vector rotates with y, the second half with x.
+def rope_tables(positions: np.ndarray, head_dim: int, base: float = ROPE_BASE) -> RopeTables:
+  """The cos and sin of CroCo's RoPE2D for each patch: the first half of a head vector rotates
+  with y, the second half with x.
+
+  They are computed on the host, once per position, as croco caches them. Computed in the graph,
+  XLA fuses them into the rotation's product and evaluates them again for every head and every
+  block (docs/pose.md, "RoPE2D").
 
   Args:
-    x: ``[B, N, heads, head_dim]`` queries or keys; head_dim divisible by 4.
-    positions: ``[N, 2]`` or ``[B, N, 2]`` integer ``(y, x)`` patch coordinates.
+    positions: ``[N, 2]`` or ``[B, N, 2]`` integer ``(y, x)`` patch coordinates
+      (``patch_positions``); host values, not traced arrays.
+    head_dim: the attention head width, divisible by 4.
     base: the RoPE frequency base (100 for Reloc3r).
+
+  Returns:
+    ``(cos, sin)``, each ``[B|1, N, 1, head_dim]`` float32, broadcasting over the heads.
   """
-  if x.ndim != 4 or x.shape[-1] % 4:
-    raise ValueError(f'rope_2d expects [B, N, heads, head_dim % 4 == 0], got {x.shape}')
-  positions = jnp.asarray(positions)
+  if isinstance(positions, jax.core.Tracer):
+    raise TypeError('rope_tables: positions must be host (numpy) patch coordinates, not a traced '
+                    'array; pass croco.patch_positions(grid_h, grid_w)')
+  if head_dim % 4:
+    raise ValueError(f'rope_tables: head_dim {head_dim} is not divisible by 4')
+  positions = np.asarray(positions)
   if positions.ndim == 2:
     positions = positions[None]
-  if positions.shape[-2:] != (x.shape[1], 2):
-    raise ValueError(f'rope_2d: positions {positions.shape} do not match tokens {x.shape}')
+  if positions.ndim != 3 or positions.shape[-1] != 2:
+    raise ValueError(f'rope_tables: positions must be [N, 2] or [B, N, 2], got {positions.shape}')
+  angle = np.concatenate([_rope_1d_angles(positions[..., 0], head_dim // 2, base),
+                          _rope_1d_angles(positions[..., 1], head_dim // 2, base)], axis=-1)
+  angle = angle[:, :, None, :].astype(np.float64)
+  return (jnp.asarray(np.cos(angle), jnp.float32), jnp.asarray(np.sin(angle), jnp.float32))
+
+
+def _rotate_half(x: jnp.ndarray) -> jnp.ndarray:
+  first, second = jnp.split(x, 2, axis=-1)
+  return jnp.concatenate([-second, first], axis=-1)
+
+
+def apply_rope(x: jnp.ndarray, rope: RopeTables) -> jnp.ndarray:
+  """RoPE2D on ``x [B, N, heads, head_dim]`` with the tables of :func:`rope_tables`."""
+  cos, sin = rope
+  if x.ndim != 4 or cos.shape[1:] != (x.shape[1], 1, x.shape[-1]):
+    raise ValueError(f'apply_rope: tables {cos.shape} do not match [B, N, heads, head_dim] '
+                     f'{x.shape}')
   y_half, x_half = jnp.split(x, 2, axis=-1)
-  return jnp.concatenate([_rope_1d(y_half, positions[..., 0], base),
-                          _rope_1d(x_half, positions[..., 1], base)], axis=-1)
+  rotated = jnp.concatenate([_rotate_half(y_half), _rotate_half(x_half)], axis=-1)
+  return x * cos.astype(x.dtype) + rotated * sin.astype(x.dtype)
+
+
+def rope_2d(x: jnp.ndarray, positions: np.ndarray, base: float = ROPE_BASE) -> jnp.ndarray:
+  """CroCo RoPE2D on ``x [B, N, heads, head_dim]`` at host ``(y, x)`` positions ``[N|B, N, 2]``."""
+  if x.ndim != 4:
+    raise ValueError(f'rope_2d expects [B, N, heads, head_dim], got {x.shape}')
+  return apply_rope(x, rope_tables(positions, x.shape[-1], base))
 
 
 def _split_heads(x: jnp.ndarray, num_heads: int) -> jnp.ndarray:
@@ -78,40 +112,34 @@ class Attention(nn.Module):
   """Self-attention with a fused ``qkv`` (split [q; k; v], heads contiguous) and RoPE on q, k."""
   num_heads: int
   adapter: AdapterSpec | None = None
-  rope_base: float = ROPE_BASE
   dtype: jnp.dtype | None = None
 
   @nn.compact
-  def __call__(self, x: jnp.ndarray, positions: jnp.ndarray, train: bool = False) -> jnp.ndarray:
+  def __call__(self, x: jnp.ndarray, rope: RopeTables, train: bool = False) -> jnp.ndarray:
     width = x.shape[-1]
     qkv = AdaptedDense(3 * width, adapter=self.adapter, dtype=self.dtype, name='qkv')(
         x, train=train)
     q, k, v = jnp.split(qkv, 3, axis=-1)
     q, k, v = (_split_heads(t, self.num_heads) for t in (q, k, v))
-    q = rope_2d(q, positions, self.rope_base)
-    k = rope_2d(k, positions, self.rope_base)
-    out = _attend(q, k, v, train)
+    out = _attend(apply_rope(q, rope), apply_rope(k, rope), v, train)
     return nn.Dense(width, dtype=self.dtype, kernel_init=dense_kernel_init, name='proj')(out)
 
 
 class CrossAttention(nn.Module):
-  """Attention of ``query`` tokens over a memory; RoPE with each side's own positions."""
+  """Attention of ``query`` tokens over a memory; RoPE with each side's own tables."""
   num_heads: int
-  rope_base: float = ROPE_BASE
   dtype: jnp.dtype | None = None
 
   @nn.compact
-  def __call__(self, query: jnp.ndarray, memory: jnp.ndarray, query_positions: jnp.ndarray,
-               memory_positions: jnp.ndarray, train: bool = False) -> jnp.ndarray:
+  def __call__(self, query: jnp.ndarray, memory: jnp.ndarray, query_rope: RopeTables,
+               memory_rope: RopeTables, train: bool = False) -> jnp.ndarray:
     width = query.shape[-1]
     dense = lambda name: nn.Dense(width, dtype=self.dtype, kernel_init=dense_kernel_init,
                                   name=name)
     q = _split_heads(dense('projq')(query), self.num_heads)
     k = _split_heads(dense('projk')(memory), self.num_heads)
     v = _split_heads(dense('projv')(memory), self.num_heads)
-    q = rope_2d(q, query_positions, self.rope_base)
-    k = rope_2d(k, memory_positions, self.rope_base)
-    return dense('proj')(_attend(q, k, v, train))
+    return dense('proj')(_attend(apply_rope(q, query_rope), apply_rope(k, memory_rope), v, train))
 
 
 class Mlp(nn.Module):
@@ -136,14 +164,13 @@ class EncoderBlock(nn.Module):
   num_heads: int
   mlp_ratio: float = 4.0
   adapter: AdapterSpec | None = None
-  rope_base: float = ROPE_BASE
   dtype: jnp.dtype | None = None
 
   @nn.compact
-  def __call__(self, x: jnp.ndarray, positions: jnp.ndarray, train: bool = False) -> jnp.ndarray:
+  def __call__(self, x: jnp.ndarray, rope: RopeTables, train: bool = False) -> jnp.ndarray:
     width = x.shape[-1]
-    x = x + Attention(self.num_heads, self.adapter, self.rope_base, self.dtype, name='attn')(
-        _norm(self.dtype, 'norm1')(x), positions, train)
+    x = x + Attention(self.num_heads, self.adapter, self.dtype, name='attn')(
+        _norm(self.dtype, 'norm1')(x), rope, train)
     mlp = Mlp(int(width * self.mlp_ratio), self.dtype, name='mlp')
     return x + mlp(_norm(self.dtype, 'norm2')(x))
 
@@ -153,17 +180,16 @@ class DecoderBlock(nn.Module):
   num_heads: int
   mlp_ratio: float = 4.0
   adapter: AdapterSpec | None = None
-  rope_base: float = ROPE_BASE
   dtype: jnp.dtype | None = None
 
   @nn.compact
-  def __call__(self, x: jnp.ndarray, memory: jnp.ndarray, positions: jnp.ndarray,
-               memory_positions: jnp.ndarray, train: bool = False) -> jnp.ndarray:
+  def __call__(self, x: jnp.ndarray, memory: jnp.ndarray, rope: RopeTables,
+               memory_rope: RopeTables, train: bool = False) -> jnp.ndarray:
     width = x.shape[-1]
-    x = x + Attention(self.num_heads, self.adapter, self.rope_base, self.dtype, name='attn')(
-        _norm(self.dtype, 'norm1')(x), positions, train)
+    x = x + Attention(self.num_heads, self.adapter, self.dtype, name='attn')(
+        _norm(self.dtype, 'norm1')(x), rope, train)
     memory = _norm(self.dtype, 'norm_y')(memory)
-    x = x + CrossAttention(self.num_heads, self.rope_base, self.dtype, name='cross_attn')(
-        _norm(self.dtype, 'norm2')(x), memory, positions, memory_positions, train)
+    x = x + CrossAttention(self.num_heads, self.dtype, name='cross_attn')(
+        _norm(self.dtype, 'norm2')(x), memory, rope, memory_rope, train)
     mlp = Mlp(int(width * self.mlp_ratio), self.dtype, name='mlp')
     return x + mlp(_norm(self.dtype, 'norm3')(x))

@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from endofast3r_jax.adapters import AdaptedDense, AdapterSpec
+from endofast3r_jax.models.activations import exact_gelu
 from endofast3r_jax.models.attention import dot_product_attention
 
 LAYER_NORM_EPS = 1e-6  # every norm of Reloc3r (docs/pose.md); torch's default 1e-5 is unused
@@ -151,7 +152,7 @@ class Mlp(nn.Module):
   def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
     width = x.shape[-1]
     x = nn.Dense(self.hidden, dtype=self.dtype, kernel_init=dense_kernel_init, name='fc1')(x)
-    x = jax.nn.gelu(x, approximate=False)
+    x = exact_gelu(x)
     return nn.Dense(width, dtype=self.dtype, kernel_init=dense_kernel_init, name='fc2')(x)
 
 

@@ -28,6 +28,7 @@ import jax.numpy as jnp
 
 from endofast3r_jax import resize
 from endofast3r_jax.adapters import AdaptedDense, AdapterSpec
+from endofast3r_jax.models.activations import exact_gelu
 from endofast3r_jax.models.attention import dot_product_attention
 
 POS_EMBED_INTERPOLATIONS = ('hf', 'original')
@@ -118,7 +119,7 @@ class Mlp(nn.Module):
   @nn.compact
   def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
     y = AdaptedDense(self.hidden, None, self.dtype, name='fc1')(x)
-    y = nn.gelu(y, approximate=False)
+    y = exact_gelu(y)
     return AdaptedDense(x.shape[-1], None, self.dtype, name='fc2')(y)
 
 

@@ -60,12 +60,13 @@ def rope_tables(positions: np.ndarray, head_dim: int, base: float = ROPE_BASE) -
   Returns:
     ``(cos, sin)``, each ``[B|1, N, 1, head_dim]`` float32, broadcasting over the heads.
   """
-  if isinstance(positions, jax.core.Tracer):
-    raise TypeError('rope_tables: positions must be host (numpy) patch coordinates, not a traced '
-                    'array; pass croco.patch_positions(grid_h, grid_w)')
   if head_dim % 4:
     raise ValueError(f'rope_tables: head_dim {head_dim} is not divisible by 4')
-  positions = np.asarray(positions)
+  try:
+    positions = np.asarray(positions)
+  except jax.errors.TracerArrayConversionError as e:
+    raise TypeError('rope_tables: positions must be host (numpy) patch coordinates, not a traced '
+                    'array; pass croco.patch_positions(grid_h, grid_w)') from e
   if positions.ndim == 2:
     positions = positions[None]
   if positions.ndim != 3 or positions.shape[-1] != 2:

@@ -24,6 +24,10 @@ def _rope_formula(x: np.ndarray, pos: np.ndarray, base: float = 100.0) -> np.nda
   return out
 
 
+def _rope(x, pos):
+  return croco.apply_rope(jnp.asarray(x), croco.rope_tables(pos, x.shape[-1]))
+
+
 def test_patch_positions_row_major():
   pos = croco.patch_positions(2, 3)
   np.testing.assert_array_equal(pos, [[0, 0], [0, 1], [0, 2], [1, 0], [1, 1], [1, 2]])
@@ -34,7 +38,7 @@ def test_patch_positions_row_major():
 def test_rope_matches_formula(rng):
   x = rng.standard_normal((2, 20, 3, 64)).astype(np.float32)
   pos = croco.patch_positions(4, 5)
-  np.testing.assert_allclose(np.asarray(croco.rope_2d(x, pos)), _rope_formula(x, pos),
+  np.testing.assert_allclose(np.asarray(_rope(x, pos)), _rope_formula(x, pos),
                              atol=2e-6, rtol=0)
 
 
@@ -46,7 +50,7 @@ def test_rope_matches_croco_torch(rng):
   # croco's layout is [B, heads, N, D]; ours is [B, N, heads, D].
   ref = rope(torch.from_numpy(x).transpose(1, 2),
              torch.from_numpy(pos).long()[None].expand(2, -1, -1)).transpose(1, 2).numpy()
-  ours = np.asarray(croco.rope_2d(x, pos))
+  ours = np.asarray(_rope(x, pos))
   assert np.max(np.abs(ours - ref)) <= 1e-5 * np.max(np.abs(ref))
 
 
@@ -54,7 +58,7 @@ def test_rope_preserves_norm_and_relative_positions(rng):
   """A rotation keeps each pair's norm; q·k depends only on the position difference."""
   q = rng.standard_normal((1, 1, 1, 64)).astype(np.float32)
   k = rng.standard_normal((1, 1, 1, 64)).astype(np.float32)
-  rotate = lambda t, y, x: np.asarray(croco.rope_2d(t, np.array([[y, x]])))
+  rotate = lambda t, y, x: np.asarray(_rope(t, np.array([[y, x]])))
   np.testing.assert_allclose(np.linalg.norm(rotate(q, 7, 3)), np.linalg.norm(q), rtol=1e-5)
   a = np.sum(rotate(q, 2, 5) * rotate(k, 1, 1))
   b = np.sum(rotate(q, 11, 9) * rotate(k, 10, 5))

@@ -93,13 +93,6 @@ def apply_rope(x: jnp.ndarray, rope: RopeTables) -> jnp.ndarray:
   return x * cos.astype(x.dtype) + rotated * sin.astype(x.dtype)
 
 
-def rope_2d(x: jnp.ndarray, positions: np.ndarray, base: float = ROPE_BASE) -> jnp.ndarray:
-  """CroCo RoPE2D on ``x [B, N, heads, head_dim]`` at host ``(y, x)`` positions ``[N|B, N, 2]``."""
-  if x.ndim != 4:
-    raise ValueError(f'rope_2d expects [B, N, heads, head_dim], got {x.shape}')
-  return apply_rope(x, rope_tables(positions, x.shape[-1], base))
-
-
 def _split_heads(x: jnp.ndarray, num_heads: int) -> jnp.ndarray:
   return x.reshape(x.shape[:-1] + (num_heads, x.shape[-1] // num_heads))
 

@@ -241,6 +241,18 @@ class _Reporter:
         checkpoint_dir=self.checkpointer.directory)
 
 
+# The random init runs once: on CPU, LLVM's optimisations take most of its compile and save
+# nothing worth it at run time (docs/training.md, "Cost of a step").
+_RUN_ONCE_CPU_OPTIONS = {'xla_backend_optimization_level': 0}
+
+
+def _initial_variables(task: Task, mesh: step_lib.DataParallel, rng: jax.Array) -> PyTree:
+  """``task.init_variables(rng)``, replicated over the mesh."""
+  init = jax.jit(task.init_variables, out_shardings=mesh.replicated).lower(rng)
+  options = _RUN_ONCE_CPU_OPTIONS if jax.default_backend() == 'cpu' else {}
+  return init.compile(compiler_options=options)(rng)
+
+
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
                        task: Task | None = None,
                        resume: bool | None = None) -> progress.RunSummary:
@@ -288,7 +300,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
                   steps_per_epoch, position['steps_per_epoch'])
     log.info('resumed from %s at step %d', checkpointer.directory, latest)
   else:
-    variables = jax.jit(task.init_variables, out_shardings=mesh.replicated)(init_rng)
+    variables = _initial_variables(task, mesh, init_rng)
     variables = mesh.replicate(task.load_pretrained(variables))
     state = jax.jit(create_state, out_shardings=mesh.replicated)(variables)
   start_step = int(jax.device_get(state.step))

@@ -67,9 +67,8 @@ def get_config():
   pose.adapter_encoder.ranks = (8, 8, 4, 4)
   pose.adapter_decoder.ranks = (4, 4)
 
-  # The finest scale only (the reference: 4). The head saw only DPT's finest level in
-  # pretraining, so the coarse scales start as noise, and the four scales cost 1.8x the step
-  # (docs/training.md, "The embedded demo").
+  # The finest scale only (the reference: 4): the four cost 1.8x the step's time, and the
+  # adapted depth is a little worse without them (docs/training.md, "The embedded demo").
   config.loss.num_scales = 1
 
   config.model.flow.resnet_width = 16

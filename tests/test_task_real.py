@@ -24,6 +24,7 @@ import pytest
 
 from configs import default
 from endofast3r_jax.data import synthetic
+from endofast3r_jax.models.flow import NUM_SCALES as NUM_FLOW_SCALES
 from endofast3r_jax.training import checkpoint as ckpt_lib
 from tests import real_task
 
@@ -126,9 +127,19 @@ def test_a_step_keeps_frozen_leaves_and_moves_trainable_ones(two_steps):
   for k in frozen:
     np.testing.assert_array_equal(first[k], initial[k], err_msg=k)
     np.testing.assert_array_equal(second[k], initial[k], err_msg=k)
+  unread = _unread_flow_heads(real_task.tiny_config('').loss.num_scales)
   still = [k for k in trainable if np.array_equal(first[k], initial[k])]
-  assert still and all(STILL_AFTER_ONE_STEP.fullmatch(k) for k in still), still
-  assert [k for k in trainable if np.array_equal(second[k], initial[k])] == []
+  assert still and all(STILL_AFTER_ONE_STEP.fullmatch(k) or unread.fullmatch(k)
+                       for k in still), still
+  assert sorted(k for k in trainable if np.array_equal(second[k], initial[k])) == sorted(
+      k for k in trainable if unread.fullmatch(k))
+
+
+def _unread_flow_heads(num_scales: int) -> re.Pattern:
+  """The flow decoders' heads at the scales that no loss term reads (``loss.num_scales``; the
+  demo's 1 leaves heads 1 to 3 of both nets without a gradient)."""
+  unread = '|'.join(str(s) for s in range(num_scales, NUM_FLOW_SCALES)) or 'none'
+  return re.compile(rf"\['(optical|appearance)_flow'\]\['decoder'\]\['head_({unread})'\].*")
 
 
 def test_resumed_step_is_bitwise_the_uninterrupted_one(two_steps):

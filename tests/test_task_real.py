@@ -24,7 +24,6 @@ import pytest
 
 from configs import default
 from endofast3r_jax.data import synthetic
-from endofast3r_jax.models.flow import NUM_SCALES as NUM_FLOW_SCALES
 from endofast3r_jax.training import checkpoint as ckpt_lib
 from tests import real_task
 
@@ -32,6 +31,8 @@ SCRIPT = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'real_task.py'
 # The first step cannot move LoRA's A: its gradient is zero while B is zero (the reference's
 # init, DoRA and LoRA alike); the second step moves it.
 STILL_AFTER_ONE_STEP = re.compile(r".*\['adapter'\]\['lora_a'\]")
+# A flow decoder's head at scale s: ['optical_flow']['decoder']['head_s']...
+FLOW_HEAD = re.compile(r"\['(?:optical|appearance)_flow'\]\['decoder'\]\['head_(\d+)'\]")
 
 
 
@@ -127,19 +128,17 @@ def test_a_step_keeps_frozen_leaves_and_moves_trainable_ones(two_steps):
   for k in frozen:
     np.testing.assert_array_equal(first[k], initial[k], err_msg=k)
     np.testing.assert_array_equal(second[k], initial[k], err_msg=k)
-  unread = _unread_flow_heads(real_task.tiny_config('').loss.num_scales)
+  unread = _unread_flow_heads(trainable, real_task.tiny_config('').loss.num_scales)
   still = [k for k in trainable if np.array_equal(first[k], initial[k])]
-  assert still and all(STILL_AFTER_ONE_STEP.fullmatch(k) or unread.fullmatch(k)
-                       for k in still), still
-  assert sorted(k for k in trainable if np.array_equal(second[k], initial[k])) == sorted(
-      k for k in trainable if unread.fullmatch(k))
+  assert still and all(STILL_AFTER_ONE_STEP.fullmatch(k) or k in unread for k in still), still
+  assert sorted(k for k in trainable if np.array_equal(second[k], initial[k])) == sorted(unread)
 
 
-def _unread_flow_heads(num_scales: int) -> re.Pattern:
-  """The flow decoders' heads at the scales that no loss term reads (``loss.num_scales``; the
-  demo's 1 leaves heads 1 to 3 of both nets without a gradient)."""
-  unread = '|'.join(str(s) for s in range(num_scales, NUM_FLOW_SCALES)) or 'none'
-  return re.compile(rf"\['(optical|appearance)_flow'\]\['decoder'\]\['head_({unread})'\].*")
+def _unread_flow_heads(keys: list[str], num_scales: int) -> set[str]:
+  """The ``keys`` of the flow decoders' heads at the scales that no loss term reads
+  (``loss.num_scales``; the demo's 1 leaves heads 1 to 3 of both nets without a gradient)."""
+  heads = (FLOW_HEAD.match(k) for k in keys)
+  return {m.string for m in heads if m and int(m[1]) >= num_scales}
 
 
 def test_resumed_step_is_bitwise_the_uninterrupted_one(two_steps):

@@ -16,6 +16,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import jax
@@ -29,6 +30,9 @@ from endofast3r_jax.training import checkpoint as ckpt_lib  # pylint: disable=wr
 from endofast3r_jax.training import loop  # pylint: disable=wrong-import-position
 
 SCRIPT = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'training_toy.py')
+# jax's events for one trace of a jitted function and one XLA compile (or cache load) of it.
+STEP_EVENTS = {'/jax/core/compile/jaxpr_trace_duration': 'trace',
+               '/jax/core/compile/backend_compile_duration': 'compile'}
 TRAIN_COLUMNS = ('flow/loss', 'main/loss', 'flow/l1', 'main/reprojection', 'lr')
 
 
@@ -170,3 +174,33 @@ def test_consecutive_nans_stop_with_a_clear_message(tmp_path, subprocess_env):
   assert 'TrainingDivergedError' in proc.stderr
   assert '3 updates in a row had a non-finite loss or gradient' in proc.stderr
   assert 'optim.max_consecutive_skips=3' in proc.stderr
+
+
+def test_the_train_step_compiles_once_beside_the_initialisation(tmp_path, monkeypatch):
+  """The step is traced and compiled on a thread while the run initialises; the loop's first
+  step then uses that program, on a fresh run and on a resume, instead of compiling again."""
+  events = []
+
+  def listen(event, duration, **kwargs):
+    del duration
+    if event in STEP_EVENTS and kwargs.get('fun_name') in ('train_step', 'jit(train_step)'):
+      events.append((STEP_EVENTS[event], threading.current_thread().name))
+
+  init = loop._initial_variables
+  init_threads = []
+
+  def recording_init(*args):
+    init_threads.append(threading.current_thread().name)
+    return init(*args)
+
+  monkeypatch.setattr(loop, '_initial_variables', recording_init)
+  once = [('trace', 'compile-train-step'), ('compile', 'compile-train-step')]
+  jax.monitoring.register_event_duration_secs_listener(listen)
+  try:
+    training_toy.run(str(tmp_path), **{'optim.epochs': 1})
+    assert events == once and init_threads == ['MainThread']
+    training_toy.run(str(tmp_path), **{'optim.epochs': 2})  # resumes at step 6
+    assert events == once * 2 and len(init_threads) == 1  # the resume restores instead
+  finally:
+    jax.monitoring.unregister_event_duration_listener(listen)
+  assert [int(r['step']) for r in _train_rows(tmp_path)] == [2, 4, 6, 8, 10, 12]

@@ -1,6 +1,7 @@
 """``train_and_evaluate``: the whole run, from initialisation or a checkpoint to the summary.
 
-Sections, in order: devices → task and state (restore or init) → step, writers, data → loop
+Sections, in order: devices → task and state (restore) → step and state (the step compiles on
+a thread while a fresh run initialises and loads its checkpoints) → writers, data → loop
 (step, logging, images, validation every epoch, checkpoints) → summary. The host side of the
 finished steps (skip guard, logging window, validations) is one ``_Reporter``; the best step is
 orbax's record (``Checkpointer.best``).
@@ -15,12 +16,14 @@ resumed run is bitwise the uninterrupted one.
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable, Iterator
+import concurrent.futures
 import dataclasses
 import functools
 import json
 import logging
 import math
 import os
+import threading
 import time
 from typing import Any
 
@@ -253,6 +256,37 @@ def _initial_variables(task: Task, mesh: step_lib.DataParallel, rng: jax.Array) 
   return init.compile(compiler_options=options)(rng)
 
 
+def _first_batch(task: Task, start_step: int) -> dict[str, np.ndarray]:
+  """This process's batch for step ``start_step + 1``, from an iterator of its own."""
+  batches = task.train_batches(start_step, jax.process_index(), jax.process_count())
+  try:
+    return next(batches)
+  finally:
+    getattr(batches, 'close', lambda: None)()
+
+
+def _compile_in_background(step: Callable, state_spec: PyTree,
+                           batch_spec: PyTree) -> concurrent.futures.Future:
+  """Starts compiling ``step`` for these shapes on a thread; ``result()`` waits for it.
+
+  The initialisation, the checkpoint loading and the first validation then run while XLA
+  compiles the step (docs/training.md, "Cost of a step"). The program lands in jit's caches: the
+  first call with the same shapes, shardings and weak types finds it, and any other call
+  compiles as before. A failure surfaces at ``result()``. The thread is a daemon, so an error
+  elsewhere does not wait for the compile to end.
+  """
+  future: concurrent.futures.Future = concurrent.futures.Future()
+
+  def compile_step() -> None:
+    try:
+      future.set_result(step.lower(state_spec, batch_spec).compile())
+    except BaseException as e:  # pylint: disable=broad-exception-caught
+      future.set_exception(e)
+
+  threading.Thread(target=compile_step, name='compile-train-step', daemon=True).start()
+  return future
+
+
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
                        task: Task | None = None,
                        resume: bool | None = None) -> progress.RunSummary:
@@ -293,21 +327,28 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
   if resume is False and latest is not None:
     raise FileExistsError(f'{checkpointer.directory} already holds step {latest}; resume or '
                           'choose another workdir')
+  state = None
   if latest is not None:
     state, position = checkpointer.restore(abstract_state, latest)
     if position.get('steps_per_epoch') not in (None, steps_per_epoch):
       log.warning('resuming with %d steps per epoch; the checkpoint was written with %s',
                   steps_per_epoch, position['steps_per_epoch'])
     log.info('resumed from %s at step %d', checkpointer.directory, latest)
-  else:
+  start_step = 0 if state is None else int(jax.device_get(state.step))
+
+  # ---------------------------------------------------------------- step and state
+  schedule = optim.schedule_from_config(config.optim, steps_per_epoch)
+  train_step = mesh.jit_step(step_lib.make_train_step(phases, schedule))
+  state_spec = jax.eval_shape(create_state, abstract_vars) if state is None else state
+  compiling = _compile_in_background(train_step, mesh.replicated_spec(state_spec),
+                                     mesh.batch_spec(_first_batch(task, start_step)))
+
+  if state is None:
     variables = _initial_variables(task, mesh, init_rng)
     variables = mesh.replicate(task.load_pretrained(variables))
     state = jax.jit(create_state, out_shardings=mesh.replicated)(variables)
-  start_step = int(jax.device_get(state.step))
 
-  # ---------------------------------------------------------------- step, writers, data
-  schedule = optim.schedule_from_config(config.optim, steps_per_epoch)
-  train_step = mesh.jit_step(step_lib.make_train_step(phases, schedule))
+  # ---------------------------------------------------------------- writers, data
   validate = _Validator(task, config, mesh)
   writer = metrics_writer.MetricsWriter(
       workdir, tensorboard=config.logging.tensorboard, use_csv=config.logging.csv,
@@ -328,6 +369,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
         val_metrics = validate(state.variables)
         if val_metrics:
           reporter.validation(0, val_metrics)
+      compiling.result()
       pending = None  # a step's results, fetched one step late so that dispatch never waits
       for step in range(start_step + 1, total_steps + 1):
         local = next(batches)

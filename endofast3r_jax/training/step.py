@@ -120,6 +120,11 @@ def make_train_step(phases: tuple[Phase, ...], schedule: optax.Schedule,
   return train_step
 
 
+def _device_dtype(x: np.ndarray) -> np.ndarray:
+  """int64 host arrays (e.g. sample indices) as int32: JAX runs without x64."""
+  return x.astype(np.int32) if x.dtype == np.int64 else x
+
+
 @dataclasses.dataclass(frozen=True)
 class DataParallel:
   """A 1-D ``data`` mesh over all devices (all hosts): batch sharded on axis 0, state replicated."""
@@ -155,15 +160,27 @@ class DataParallel:
     return jax.tree.map(
         lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=self.replicated), tree)
 
+  def replicated_spec(self, tree: PyTree) -> PyTree:
+    """ShapeDtypeStructs of ``tree``'s leaves (weak types kept) with the replicated sharding:
+    what a state placed by :meth:`replicate` or ``jit(out_shardings=replicated)`` looks like."""
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(
+        x.shape, x.dtype, sharding=self.replicated, weak_type=x.weak_type), tree)
+
   def shard_batch(self, local_batch: Mapping[str, np.ndarray]) -> dict[str, jax.Array]:
     """This host's slice of the global batch → global arrays sharded along the batch axis."""
     def put(x):
-      x = np.asarray(x)
-      if x.dtype == np.int64:  # e.g. sample indices; JAX runs without x64
-        x = x.astype(np.int32)
+      x = _device_dtype(np.asarray(x))
       global_shape = (x.shape[0] * jax.process_count(),) + x.shape[1:]
       return jax.make_array_from_process_local_data(self.batch_sharding, x, global_shape)
     return {k: put(v) for k, v in local_batch.items()}
+
+  def batch_spec(self, local_batch: Mapping[str, np.ndarray]) -> dict[str, jax.ShapeDtypeStruct]:
+    """What :meth:`shard_batch` makes of ``local_batch``, as ShapeDtypeStructs."""
+    def spec(x):
+      x = np.asarray(x)
+      return jax.ShapeDtypeStruct((x.shape[0] * jax.process_count(),) + x.shape[1:],
+                                  _device_dtype(x[:0]).dtype, sharding=self.batch_sharding)
+    return {k: spec(v) for k, v in local_batch.items()}
 
   def jit_step(self, train_step: StepFn) -> Callable:
     """The step compiled once: the state buffers are donated and come back replicated."""

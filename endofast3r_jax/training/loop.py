@@ -339,9 +339,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
   # ---------------------------------------------------------------- step and state
   schedule = optim.schedule_from_config(config.optim, steps_per_epoch)
   train_step = mesh.jit_step(step_lib.make_train_step(phases, schedule))
-  state_spec = jax.eval_shape(create_state, abstract_vars) if state is None else state
-  compiling = _compile_in_background(train_step, mesh.replicated_spec(state_spec),
-                                     mesh.batch_spec(_first_batch(task, start_step)))
+  compiling = _compile_in_background(
+      train_step, abstract_state if state is None else mesh.abstract(state),
+      mesh.batch_spec(_first_batch(task, start_step)))
 
   if state is None:
     variables = _initial_variables(task, mesh, init_rng)

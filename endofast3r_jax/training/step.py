@@ -156,13 +156,9 @@ class DataParallel:
     return jax.device_put(tree, self.replicated)
 
   def abstract(self, tree: PyTree) -> PyTree:
-    """ShapeDtypeStructs with the replicated sharding: a restore target for any device count."""
-    return jax.tree.map(
-        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=self.replicated), tree)
-
-  def replicated_spec(self, tree: PyTree) -> PyTree:
     """ShapeDtypeStructs of ``tree``'s leaves (weak types kept) with the replicated sharding:
-    what a state placed by :meth:`replicate` or ``jit(out_shardings=replicated)`` looks like."""
+    a restore target for any device count, and what a state placed by :meth:`replicate` or
+    ``jit(out_shardings=replicated)`` is compiled for."""
     return jax.tree.map(lambda x: jax.ShapeDtypeStruct(
         x.shape, x.dtype, sharding=self.replicated, weak_type=x.weak_type), tree)
 

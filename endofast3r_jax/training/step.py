@@ -120,9 +120,15 @@ def make_train_step(phases: tuple[Phase, ...], schedule: optax.Schedule,
   return train_step
 
 
-def _device_dtype(x: np.ndarray) -> np.ndarray:
-  """int64 host arrays (e.g. sample indices) as int32: JAX runs without x64."""
-  return x.astype(np.int32) if x.dtype == np.int64 else x
+def _device_dtype(dtype: np.dtype) -> np.dtype:
+  """A host array's dtype on the device: int64 (e.g. sample indices) as int32, as JAX runs
+  without x64."""
+  return np.dtype(np.int32) if dtype == np.int64 else np.dtype(dtype)
+
+
+def _global_shape(local: np.ndarray) -> tuple[int, ...]:
+  """The global batch's shape of one process's slice (equal slices on every process)."""
+  return (local.shape[0] * jax.process_count(),) + local.shape[1:]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -165,17 +171,17 @@ class DataParallel:
   def shard_batch(self, local_batch: Mapping[str, np.ndarray]) -> dict[str, jax.Array]:
     """This host's slice of the global batch → global arrays sharded along the batch axis."""
     def put(x):
-      x = _device_dtype(np.asarray(x))
-      global_shape = (x.shape[0] * jax.process_count(),) + x.shape[1:]
-      return jax.make_array_from_process_local_data(self.batch_sharding, x, global_shape)
+      x = np.asarray(x)
+      x = x.astype(_device_dtype(x.dtype), copy=False)
+      return jax.make_array_from_process_local_data(self.batch_sharding, x, _global_shape(x))
     return {k: put(v) for k, v in local_batch.items()}
 
   def batch_spec(self, local_batch: Mapping[str, np.ndarray]) -> dict[str, jax.ShapeDtypeStruct]:
     """What :meth:`shard_batch` makes of ``local_batch``, as ShapeDtypeStructs."""
     def spec(x):
       x = np.asarray(x)
-      return jax.ShapeDtypeStruct((x.shape[0] * jax.process_count(),) + x.shape[1:],
-                                  _device_dtype(x[:0]).dtype, sharding=self.batch_sharding)
+      return jax.ShapeDtypeStruct(_global_shape(x), _device_dtype(x.dtype),
+                                  sharding=self.batch_sharding)
     return {k: spec(v) for k, v in local_batch.items()}
 
   def jit_step(self, train_step: StepFn) -> Callable:

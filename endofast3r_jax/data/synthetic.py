@@ -198,7 +198,8 @@ class Tube:
   def _rows(self, z: np.ndarray) -> np.ndarray:
     # Nearest tabulated sample: at TABLE_STEP the interpolation error is far below CONVERGED.
     i = np.rint((z - np.float32(self.z_range[0])) * np.float32(1 / TABLE_STEP)).astype(np.int32)
-    return self.table[np.clip(i, 0, len(self.table) - 1)]
+    # np.take, not fancy indexing: the same rows several times faster; 'clip' keeps the ends.
+    return np.take(self.table, i, axis=0, mode='clip')
 
   def signed(self, p: np.ndarray) -> np.ndarray:
     """ρ − r(z, θ) at points [..., 3]: negative inside the tube (a radial distance, mm)."""
@@ -471,7 +472,7 @@ def _trace(tube: Tube, origin: np.ndarray, rays: np.ndarray, s: np.ndarray, sphe
     slope = (f - prev_f) / np.where(s == prev_s, np.float32(1e-6), s - prev_s)
     step = np.where(slope > 1e-3, -f / np.maximum(slope, 1e-3), -f * step_scale)
     prev_s, prev_f = s, f
-    s = s + np.clip(step, -10.0, 10.0)
+    s = s + np.minimum(np.maximum(step, -10.0), 10.0)
     f = tube.signed(origin + s[:, None] * rays)
   return s, f
 
@@ -503,17 +504,20 @@ def _bracket(tube: Tube, origin: np.ndarray, rays: np.ndarray,
   step_scale = 1.0 / (tube.lipschitz * np.linalg.norm(rays, axis=-1))
   lo, hi = s.copy(), s.copy()
   f = tube.signed(origin + lo[:, None] * rays)
-  open_ = f < 0
+  # The rays still inside march as one compact set; each writes (lo, hi) back when it crosses.
+  open_ = np.flatnonzero(f < 0)
+  lo_o, f_o, scale_o, rays_o = lo[open_], f[open_], step_scale[open_], rays[open_]
   for _ in range(int(2 * MAX_DEPTH / MIN_STEP)):
-    if not open_.any():
+    if not open_.size:
       break
-    idx = np.flatnonzero(open_)
-    hi[idx] = lo[idx] + np.maximum(-f[idx] * step_scale[idx], MIN_STEP)
-    f_hi = tube.signed(origin + hi[idx, None] * rays[idx])
-    crossed = (f_hi >= 0) | (hi[idx] > 2 * MAX_DEPTH)
-    moved = idx[~crossed]
-    lo[moved], f[moved] = hi[moved], f_hi[~crossed]
-    open_[idx[crossed]] = False
+    hi_o = lo_o + np.maximum(-f_o * scale_o, MIN_STEP)
+    f_hi = tube.signed(origin + hi_o[:, None] * rays_o)
+    crossed = (f_hi >= 0) | (hi_o > 2 * MAX_DEPTH)
+    lo[open_[crossed]], hi[open_[crossed]] = lo_o[crossed], hi_o[crossed]
+    stay = ~crossed
+    open_, lo_o, f_o = open_[stay], hi_o[stay], f_hi[stay]
+    scale_o, rays_o = scale_o[stay], rays_o[stay]
+  lo[open_] = hi[open_] = lo_o
   for _ in range(12):
     mid = 0.5 * (lo + hi)
     inside = tube.signed(origin + mid[:, None] * rays) < 0

@@ -14,6 +14,7 @@ Nothing is downloaded: pass the path of a file you have.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 import logging
 from pathlib import Path
 from typing import Any
@@ -117,6 +118,26 @@ def load_pretrained(variables: dict, model_config: ml_collections.ConfigDict,
       log.warning('model.flow.%s_encoder_checkpoint / %s_checkpoint are empty: the %s network '
                   'starts from RANDOM weights', prefix, prefix, network)
   return variables
+
+
+def overwritten_by_load(model_config: ml_collections.ConfigDict,
+                        init_from: str = '') -> Callable[[str], bool]:
+  """Whether :func:`load_pretrained` with these fields replaces the variable at a '/'-joined
+  path ('params/depth/head/conv3/kernel') whatever its value: every leaf with ``init_from``;
+  else the depth network's but its adapters, the whole pose network (Reloc3rX initialises its
+  fresh head and adapters itself, ``reloc3r_variables_from_state_dict``), and a flow net's
+  params and BatchNorm statistics when its two files are given."""
+  if init_from:
+    return lambda path: True
+  prefixes = []
+  if model_config.pose.checkpoint:
+    prefixes.append('params/pose/')
+  for network, prefix in (('optical_flow', 'position'), ('appearance_flow', 'transform')):
+    if model_config.flow[f'{prefix}_encoder_checkpoint']:
+      prefixes += [f'params/{network}/', f'batch_stats/{network}/']
+  depth = bool(model_config.depth.checkpoint)
+  return lambda path: (path.startswith(tuple(prefixes))
+                       or (depth and path.startswith('params/depth/') and '/adapter/' not in path))
 
 
 def _load_depth(template: dict, path: str) -> dict:

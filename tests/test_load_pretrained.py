@@ -232,6 +232,31 @@ def test_all_four_families_fill_the_full_tree(files, fresh, rng):
                                   enc['encoder.bn1.running_var'])
 
 
+def test_overwritten_by_load_marks_exactly_what_the_files_replace(files, fresh):
+  """``overwritten_by_load`` (the leaves whose random init a run skips): with every marked leaf
+  a NaN placeholder, loading gives the same tree as from the initialised one; every unmarked
+  leaf (the depth adapters) comes through as passed in."""
+  config = _config(files)
+  overwritten = pretrained.overwritten_by_load(config.model)
+  names = [jax.tree_util.keystr(path, simple=True, separator='/')
+           for path, _ in jax.tree_util.tree_flatten_with_path(fresh)[0]]
+  marked = {name for name in names if overwritten(name)}
+  assert marked and all('/adapter/' in n for n in set(names) - marked), set(names) - marked
+  placeholders = jax.tree_util.tree_map_with_path(
+      lambda path, x: (np.broadcast_to(np.array(np.nan, x.dtype), x.shape)
+                       if jax.tree_util.keystr(path, simple=True, separator='/') in marked
+                       else x), fresh)
+  expected = _flat(pretrained.load_pretrained(fresh, config.model))
+  loaded = _flat(pretrained.load_pretrained(placeholders, config.model))
+  assert loaded.keys() == expected.keys()
+  for k, v in loaded.items():
+    np.testing.assert_array_equal(v, expected[k], err_msg=k)
+  initial = _flat(fresh)
+  for k in set(names) - marked:
+    np.testing.assert_array_equal(loaded[k], initial[k], err_msg=k)
+  assert not pretrained.overwritten_by_load(_config({}, networks=()).model)('params/depth/x')
+
+
 def test_original_depth_pth_fills_the_depth_network(files, fresh, rng):
   config = _config(files, networks=('depth',), depth='original')
   loaded = pretrained.load_pretrained(fresh, config.model)

@@ -11,8 +11,10 @@ The subprocesses share one persistent compilation cache so that only the first c
 """
 
 import csv
+import dataclasses
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -28,6 +30,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import training_toy  # pylint: disable=g-import-not-at-top,wrong-import-position
 from endofast3r_jax.training import checkpoint as ckpt_lib  # pylint: disable=wrong-import-position
 from endofast3r_jax.training import loop  # pylint: disable=wrong-import-position
+from endofast3r_jax.training import step as step_lib  # pylint: disable=wrong-import-position
 
 SCRIPT = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'training_toy.py')
 # jax's events for one trace of a jitted function and one XLA compile (or cache load) of it.
@@ -204,3 +207,35 @@ def test_the_train_step_compiles_once_beside_the_initialisation(tmp_path, monkey
   finally:
     jax.monitoring.unregister_event_duration_listener(listen)
   assert [int(r['step']) for r in _train_rows(tmp_path)] == [2, 4, 6, 8, 10, 12]
+
+
+def _leaves_by_name(tree):
+  return dict(zip(loop._leaf_names(tree), jax.tree_util.tree_leaves(tree)))
+
+
+def test_the_init_skips_what_load_pretrained_overwrites():
+  """The leaves ``Task.overwritten`` marks start as NaN placeholders and the others are the full
+  init's bit for bit; a marked leaf that ``load_pretrained`` leaves alone stops the run."""
+  config = training_toy.toy_config()
+  full_task = training_toy.toy_task(config)
+  rng = jax.random.PRNGKey(3)
+  full = _leaves_by_name(jax.jit(full_task.init_variables)(rng))
+  marked = sorted(name for name in full if '/depth/' in name)
+  assert marked and len(marked) < len(full)
+  task = dataclasses.replace(full_task, overwritten=lambda name: name in marked)
+  mesh = step_lib.DataParallel.create()
+  initial = _leaves_by_name(loop._initial_variables(task, mesh, rng))
+  assert initial.keys() == full.keys()
+  for name, value in initial.items():
+    if name in marked:
+      assert value.shape == full[name].shape and np.isnan(value).all(), name
+    else:
+      np.testing.assert_array_equal(np.asarray(value), np.asarray(full[name]), err_msg=name)
+
+  variables = loop._initial_variables(task, mesh, rng)
+  filled = jax.tree_util.tree_map_with_path(
+      lambda path, x: np.zeros(x.shape, x.dtype) if '/depth/' in jax.tree_util.keystr(
+          path, simple=True, separator='/') else x, variables)
+  assert loop._check_loaded(task, filled) is filled
+  with pytest.raises(RuntimeError, match=re.escape(marked[0])):
+    loop._check_loaded(task, variables)

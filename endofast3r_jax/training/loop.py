@@ -28,6 +28,7 @@ import time
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import ml_collections
 import numpy as np
 from tqdm.contrib import logging as tqdm_logging
@@ -66,6 +67,9 @@ class Task:
     patterns: ``{'flow': regexes, 'main': regexes}`` of the trainable leaves of each phase.
     holds: per phase, ``(regexes, steps)``: those leaves get a zero update for the phase's
       first ``steps`` optimizer updates (``optim.hold_steps``).
+    overwritten: whether ``load_pretrained`` replaces the leaf at a '/'-joined path
+      ('params/pose/dec_norm/scale') whatever its init; a fresh run does not compute the random
+      init of those leaves.
   """
   init_variables: Callable[[jax.Array], dict[str, PyTree]]
   load_pretrained: Callable[[dict[str, PyTree]], dict[str, PyTree]]
@@ -78,6 +82,7 @@ class Task:
   patterns: dict[str, tuple[str, ...]]
   holds: dict[str, tuple[tuple[tuple[str, ...], int], ...]] = dataclasses.field(
       default_factory=dict)
+  overwritten: Callable[[str], bool] = lambda path: False
 
 
 def endofast3r_task(config: ml_collections.ConfigDict) -> Task:
@@ -122,6 +127,7 @@ def endofast3r_task(config: ml_collections.ConfigDict) -> Task:
       steps_per_epoch=int(steps_per_epoch),
       patterns=optim.phase_patterns(config),
       holds=optim.phase_holds(config),
+      overwritten=pretrained.overwritten_by_load(config.model, config.init_from),
   )
 
 
@@ -249,11 +255,49 @@ class _Reporter:
 _RUN_ONCE_CPU_OPTIONS = {'xla_backend_optimization_level': 0}
 
 
+def _leaf_names(tree: PyTree) -> list[str]:
+  """'/'-joined paths of the leaves, in ``tree_leaves`` order: 'params/pose/dec_norm/scale'."""
+  return [jax.tree_util.keystr(path, simple=True, separator='/')
+          for path, _ in jax.tree_util.tree_flatten_with_path(tree)[0]]
+
+
+def _skips_init(task: Task, name: str, leaf: jax.ShapeDtypeStruct) -> bool:
+  # Only floating leaves: their NaN placeholder is what _check_loaded looks for.
+  return task.overwritten(name) and jnp.issubdtype(leaf.dtype, jnp.floating)
+
+
 def _initial_variables(task: Task, mesh: step_lib.DataParallel, rng: jax.Array) -> PyTree:
-  """``task.init_variables(rng)``, replicated over the mesh."""
-  init = jax.jit(task.init_variables, out_shardings=mesh.replicated).lower(rng)
+  """``task.init_variables(rng)``, replicated over the mesh, except the leaves that
+  ``task.load_pretrained`` overwrites: those are zero-memory NaN placeholders, and XLA drops
+  their init from the program. A leaf's init depends on its path and ``rng`` alone, so the
+  others are the full init's, bit for bit."""
+  abstract = jax.eval_shape(task.init_variables, rng)
+  shapes, treedef = jax.tree_util.tree_flatten(abstract)
+  names = _leaf_names(abstract)
+  fresh = [i for i, (name, leaf) in enumerate(zip(names, shapes))
+           if not _skips_init(task, name, leaf)]
+
+  def init(key: jax.Array) -> list[jax.Array]:
+    every = jax.tree_util.tree_leaves(task.init_variables(key))
+    return [every[i] for i in fresh]
+
+  lowered = jax.jit(init, out_shardings=mesh.replicated).lower(rng)
   options = _RUN_ONCE_CPU_OPTIONS if jax.default_backend() == 'cpu' else {}
-  return init.compile(compiler_options=options)(rng)
+  leaves = [np.broadcast_to(np.array(np.nan, leaf.dtype), leaf.shape) for leaf in shapes]
+  for i, value in zip(fresh, lowered.compile(compiler_options=options)(rng)):
+    leaves[i] = value
+  return jax.tree_util.tree_unflatten(treedef, leaves)
+
+
+def _check_loaded(task: Task, variables: PyTree) -> PyTree:
+  """``variables`` after ``task.load_pretrained``; a leaf it was to overwrite but left at its
+  placeholder (all NaN) is an error, never a silent NaN start."""
+  left = [name for name, leaf in zip(_leaf_names(variables), jax.tree_util.tree_leaves(variables))
+          if _skips_init(task, name, leaf) and np.isnan(np.asarray(leaf)).all()]
+  if left:
+    raise RuntimeError(f'load_pretrained did not fill {len(left)} leaves that the task marks as '
+                       f'overwritten (Task.overwritten), e.g. {left[:3]}')
+  return variables
 
 
 def _first_batch(task: Task, start_step: int) -> dict[str, np.ndarray]:
@@ -345,7 +389,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
 
   if state is None:
     variables = _initial_variables(task, mesh, init_rng)
-    variables = mesh.replicate(task.load_pretrained(variables))
+    variables = mesh.replicate(_check_loaded(task, task.load_pretrained(variables)))
     state = jax.jit(create_state, out_shardings=mesh.replicated)(variables)
 
   # ---------------------------------------------------------------- writers, data

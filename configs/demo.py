@@ -75,7 +75,9 @@ def get_config():
   config.model.flow.decoder_channels = (8, 16, 16, 32, 64)
 
   config.optim.batch_size = 4
-  config.optim.epochs = 6
+  # 250 steps. As in the paper's 10 epochs (configs/scared.py), the step decay does not fire
+  # within the run: the learning rate stays 1e-4 throughout.
+  config.optim.epochs = 5
   config.optim.steps_per_epoch = 50
   config.optim.lr_step_epochs = 5
   config.optim.learning_rate = 1e-4  # the paper's; 3e-4 wrecks the pretrained neck and head

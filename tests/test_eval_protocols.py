@@ -9,6 +9,7 @@ from scipy.spatial.transform import Rotation
 from endofast3r_jax.data import hamlyn
 from endofast3r_jax.data import images
 from endofast3r_jax.data import stereomis
+from endofast3r_jax.evaluation import baselines
 from endofast3r_jax.evaluation import exports
 from endofast3r_jax.evaluation import protocols
 from endofast3r_jax.evaluation.protocols import Predictor
@@ -96,3 +97,40 @@ def test_stereomis_gt_conversion_and_ate(tmp_path, rng):
   assert calls == [3, 4, 5, 6, 7, 8] and res['num_snippets'] == 5
   assert res['ate_mean'] == pytest.approx(0.0, abs=1e-9)
   assert res['ate_rmse_sim3'] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_a_partial_last_batch_is_padded_to_one_shape_and_trimmed(rng):
+  """Predictors see ``batch_size`` inputs only (one compile), and the padded copies of the last
+  batch leave no trace: the figures are those of a frame-by-frame evaluation."""
+  images = rng.uniform(size=(7, 16, 20, 3)).astype(np.float32)
+  gts = [rng.uniform(5, 50, size=(16, 20)) for _ in range(7)]
+  sizes = []
+
+  def depth(batch):
+    sizes.append(len(batch))
+    return batch.mean(-1) + 0.01
+
+  def pose(a, b):
+    sizes.append(len(a))
+    out = np.tile(np.eye(4), (len(a), 1, 1))
+    out[:, 0, 3] = a.mean((1, 2, 3)) - b.mean((1, 2, 3))
+    return out
+
+  predictor = Predictor('stand-in', depth=depth, pose=pose)
+  stats = baselines.ground_truth_stats(gts, min_depth=1e-3, max_depth=150.0)
+  run = lambda batch_size: protocols.evaluate_depth_stream(
+      predictor, zip(images, gts), stats, batch_size=batch_size, min_depth=1e-3,
+      max_depth=150.0, log=lambda _: None)
+  batched = run(3)
+  assert sizes == [3, 3, 3]
+  single = run(1)
+  assert batched.keys() == single.keys()
+  for key, value in single.items():
+    if key != 'baselines':
+      np.testing.assert_allclose(batched[key], value, rtol=1e-12, err_msg=key)
+  sizes.clear()
+  poses = protocols.predict_relative_poses(predictor, zip(images[:-1], images[1:]), batch_size=4)
+  assert sizes == [4, 4]
+  np.testing.assert_array_equal(
+      poses, protocols.predict_relative_poses(predictor, zip(images[:-1], images[1:]),
+                                              batch_size=1))

@@ -179,9 +179,14 @@ def _block_spec(config_adapter, width_in, width_out, prefix):
   return A.block_specs(width_in, width_out, **config_adapter)[i]
 
 
-def test_all_four_families_fill_the_full_tree(files, fresh, rng):
+@pytest.fixture(scope='module')
+def loaded(files, fresh):
+  """All four files loaded into ``fresh`` (configs/scared.py's model at the files' sizes)."""
+  return pretrained.load_pretrained(fresh, _config(files).model)
+
+
+def test_all_four_families_fill_the_full_tree(files, fresh, loaded, rng):
   config = _config(files)
-  loaded = pretrained.load_pretrained(fresh, config.model)
   assert set(loaded['params']) == set(model_lib.NETWORKS)
   assert set(loaded['batch_stats']) == {'optical_flow', 'appearance_flow'}
 
@@ -232,7 +237,7 @@ def test_all_four_families_fill_the_full_tree(files, fresh, rng):
                                   enc['encoder.bn1.running_var'])
 
 
-def test_overwritten_by_load_marks_exactly_what_the_files_replace(files, fresh):
+def test_overwritten_by_load_marks_exactly_what_the_files_replace(files, fresh, loaded):
   """``overwritten_by_load`` (the leaves whose random init a run skips): with every marked leaf
   a NaN placeholder, loading gives the same tree as from the initialised one; every unmarked
   leaf (the depth adapters) comes through as passed in."""
@@ -246,14 +251,14 @@ def test_overwritten_by_load_marks_exactly_what_the_files_replace(files, fresh):
       lambda path, x: (np.broadcast_to(np.array(np.nan, x.dtype), x.shape)
                        if jax.tree_util.keystr(path, simple=True, separator='/') in marked
                        else x), fresh)
-  expected = _flat(pretrained.load_pretrained(fresh, config.model))
-  loaded = _flat(pretrained.load_pretrained(placeholders, config.model))
-  assert loaded.keys() == expected.keys()
-  for k, v in loaded.items():
+  expected = _flat(loaded)
+  from_placeholders = _flat(pretrained.load_pretrained(placeholders, config.model))
+  assert from_placeholders.keys() == expected.keys()
+  for k, v in from_placeholders.items():
     np.testing.assert_array_equal(v, expected[k], err_msg=k)
   initial = _flat(fresh)
   for k in set(names) - marked:
-    np.testing.assert_array_equal(loaded[k], initial[k], err_msg=k)
+    np.testing.assert_array_equal(from_placeholders[k], initial[k], err_msg=k)
   assert not pretrained.overwritten_by_load(_config({}, networks=()).model)('params/depth/x')
 
 

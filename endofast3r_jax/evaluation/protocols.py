@@ -62,15 +62,17 @@ class Predictor:
   pose: PoseFn | None = None
 
 
-def _batched(items: Iterable[Any], size: int) -> Iterator[list[Any]]:
+def _batched(items: Iterable[Any], size: int) -> Iterator[tuple[list[Any], int]]:
+  """(batch, n): ``size`` items at a time, the last batch padded with its last item so that a
+  jitted predictor compiles one shape; its first n are the real ones."""
   batch = []
   for item in items:
     batch.append(item)
     if len(batch) == size:
-      yield batch
+      yield batch, size
       batch = []
   if batch:
-    yield batch
+    yield batch + batch[-1:] * (size - len(batch)), len(batch)
 
 
 # ------------------------------------------------------------------------------------ depth
@@ -95,10 +97,10 @@ def evaluate_depth_stream(predictor: Predictor, samples: Iterable[tuple[np.ndarr
   gt_spread = baselines.SpreadAccumulator(gt_stats.always_valid)
   index = 0
   start = time.perf_counter()
-  for batch in _batched(samples, batch_size):
+  for batch, n in _batched(samples, batch_size):
     images = np.stack([image for image, _ in batch])
-    disps = np.asarray(predictor.depth(images))
-    for disp, (_, gt) in zip(disps, batch):
+    disps = np.asarray(predictor.depth(images))[:n]
+    for disp, (_, gt) in zip(disps, batch[:n]):
       for name in names:
         pred = (depth_metrics.resize_disparity(disp, *gt.shape) if name == 'method' else
                 baselines.baseline_disparity(name, gt_stats, gt.shape))
@@ -127,10 +129,10 @@ def predict_relative_poses(predictor: Predictor, pairs: Iterable[tuple[np.ndarra
   if predictor.pose is None:
     raise ValueError(f'{predictor.name} has no pose network')
   out = []
-  for batch in _batched(pairs, batch_size):
+  for batch, n in _batched(pairs, batch_size):
     a = np.stack([p[0] for p in batch])
     b = np.stack([p[1] for p in batch])
-    out.append(np.asarray(predictor.pose(a, b), np.float64))
+    out.append(np.asarray(predictor.pose(a, b), np.float64)[:n])
   return np.concatenate(out)
 
 

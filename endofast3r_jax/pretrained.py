@@ -137,13 +137,18 @@ def overwritten_by_load(model_config: ml_collections.ConfigDict,
       prefixes += [f'params/{network}/', f'batch_stats/{network}/']
   depth = bool(model_config.depth.checkpoint)
   return lambda path: (path.startswith(tuple(prefixes))
-                       or (depth and path.startswith('params/depth/') and '/adapter/' not in path))
+                       or (depth and path.startswith('params/depth/') and not _is_adapter(path)))
+
+
+def _is_adapter(path: str) -> bool:
+  """A DoMoRA leaf: the DA V2 files do not hold it, so it keeps its fresh init."""
+  return '/adapter/' in path
 
 
 def _load_depth(template: dict, path: str) -> dict:
   """Depth Anything V2 weights into the depth params; adapter leaves keep their init."""
   flat = traverse_util.flatten_dict(template, sep='/')
-  fresh = [k for k in flat if '/adapter/' in k]
+  fresh = [k for k in flat if _is_adapter(k)]
   return da_weights.fill_depth_params(jax.tree_util.tree_map(np.asarray, template),
                                       common.read_state_dict(path), path, allow_missing=fresh)
 

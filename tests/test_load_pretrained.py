@@ -30,6 +30,7 @@ from configs import scared  # noqa: E402
 from endofast3r_jax import adapters as A  # noqa: E402
 from endofast3r_jax import pretrained  # noqa: E402
 from endofast3r_jax.models import endofast3r as model_lib  # noqa: E402
+from endofast3r_jax.training import partition  # noqa: E402
 from endofast3r_jax.weights import af_sfmlearner, common  # noqa: E402
 from endofast3r_jax.weights import depth_anything as da_weights  # noqa: E402
 from endofast3r_jax.weights import reloc3r as reloc3r_weights  # noqa: E402
@@ -243,13 +244,12 @@ def test_overwritten_by_load_marks_exactly_what_the_files_replace(files, fresh, 
   leaf (the depth adapters) comes through as passed in."""
   config = _config(files)
   overwritten = pretrained.overwritten_by_load(config.model)
-  names = [jax.tree_util.keystr(path, simple=True, separator='/')
-           for path, _ in jax.tree_util.tree_flatten_with_path(fresh)[0]]
+  names = [partition.path_str(path) for path, _ in jax.tree_util.tree_flatten_with_path(fresh)[0]]
   marked = {name for name in names if overwritten(name)}
   assert marked and all('/adapter/' in n for n in set(names) - marked), set(names) - marked
   placeholders = jax.tree_util.tree_map_with_path(
       lambda path, x: (np.broadcast_to(np.array(np.nan, x.dtype), x.shape)
-                       if jax.tree_util.keystr(path, simple=True, separator='/') in marked
+                       if partition.path_str(path) in marked
                        else x), fresh)
   expected = _flat(loaded)
   from_placeholders = _flat(pretrained.load_pretrained(placeholders, config.model))

@@ -30,6 +30,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import training_toy  # pylint: disable=g-import-not-at-top,wrong-import-position
 from endofast3r_jax.training import checkpoint as ckpt_lib  # pylint: disable=wrong-import-position
 from endofast3r_jax.training import loop  # pylint: disable=wrong-import-position
+from endofast3r_jax.training import partition  # pylint: disable=wrong-import-position
 from endofast3r_jax.training import step as step_lib  # pylint: disable=wrong-import-position
 
 SCRIPT = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'training_toy.py')
@@ -210,7 +211,8 @@ def test_the_train_step_compiles_once_beside_the_initialisation(tmp_path, monkey
 
 
 def _leaves_by_name(tree):
-  return dict(zip(loop._leaf_names(tree), jax.tree_util.tree_leaves(tree)))
+  return {partition.path_str(path): leaf
+          for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]}
 
 
 def test_the_init_skips_what_load_pretrained_overwrites():
@@ -224,7 +226,8 @@ def test_the_init_skips_what_load_pretrained_overwrites():
   assert marked and len(marked) < len(full)
   task = dataclasses.replace(full_task, overwritten=lambda name: name in marked)
   mesh = step_lib.DataParallel.create()
-  initial = _leaves_by_name(loop._initial_variables(task, mesh, rng))
+  variables = loop._initial_variables(task, mesh, rng)
+  initial = _leaves_by_name(variables)
   assert initial.keys() == full.keys()
   for name, value in initial.items():
     if name in marked:
@@ -232,10 +235,9 @@ def test_the_init_skips_what_load_pretrained_overwrites():
     else:
       np.testing.assert_array_equal(np.asarray(value), np.asarray(full[name]), err_msg=name)
 
-  variables = loop._initial_variables(task, mesh, rng)
   filled = jax.tree_util.tree_map_with_path(
-      lambda path, x: np.zeros(x.shape, x.dtype) if '/depth/' in jax.tree_util.keystr(
-          path, simple=True, separator='/') else x, variables)
+      lambda path, x: np.zeros(x.shape, x.dtype) if partition.path_str(path) in marked else x,
+      variables)
   assert loop._check_loaded(task, filled) is filled
   with pytest.raises(RuntimeError, match=re.escape(marked[0])):
     loop._check_loaded(task, variables)

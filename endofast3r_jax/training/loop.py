@@ -255,12 +255,6 @@ class _Reporter:
 _RUN_ONCE_CPU_OPTIONS = {'xla_backend_optimization_level': 0}
 
 
-def _leaf_names(tree: PyTree) -> list[str]:
-  """'/'-joined paths of the leaves, in ``tree_leaves`` order: 'params/pose/dec_norm/scale'."""
-  return [jax.tree_util.keystr(path, simple=True, separator='/')
-          for path, _ in jax.tree_util.tree_flatten_with_path(tree)[0]]
-
-
 def _skips_init(task: Task, name: str, leaf: jax.ShapeDtypeStruct) -> bool:
   # Only floating leaves: their NaN placeholder is what _check_loaded looks for.
   return task.overwritten(name) and jnp.issubdtype(leaf.dtype, jnp.floating)
@@ -271,11 +265,10 @@ def _initial_variables(task: Task, mesh: step_lib.DataParallel, rng: jax.Array) 
   ``task.load_pretrained`` overwrites: those are zero-memory NaN placeholders, and XLA drops
   their init from the program. A leaf's init depends on its path and ``rng`` alone, so the
   others are the full init's, bit for bit."""
-  abstract = jax.eval_shape(task.init_variables, rng)
-  shapes, treedef = jax.tree_util.tree_flatten(abstract)
-  names = _leaf_names(abstract)
-  fresh = [i for i, (name, leaf) in enumerate(zip(names, shapes))
-           if not _skips_init(task, name, leaf)]
+  flat, treedef = jax.tree_util.tree_flatten_with_path(jax.eval_shape(task.init_variables, rng))
+  shapes = [leaf for _, leaf in flat]
+  fresh = [i for i, (path, leaf) in enumerate(flat)
+           if not _skips_init(task, partition.path_str(path), leaf)]
 
   def init(key: jax.Array) -> list[jax.Array]:
     every = jax.tree_util.tree_leaves(task.init_variables(key))
@@ -292,8 +285,9 @@ def _initial_variables(task: Task, mesh: step_lib.DataParallel, rng: jax.Array) 
 def _check_loaded(task: Task, variables: PyTree) -> PyTree:
   """``variables`` after ``task.load_pretrained``; a leaf it was to overwrite but left at its
   placeholder (all NaN) is an error, never a silent NaN start."""
-  left = [name for name, leaf in zip(_leaf_names(variables), jax.tree_util.tree_leaves(variables))
-          if _skips_init(task, name, leaf) and np.isnan(np.asarray(leaf)).all()]
+  left = [partition.path_str(path)
+          for path, leaf in jax.tree_util.tree_flatten_with_path(variables)[0]
+          if _skips_init(task, partition.path_str(path), leaf) and np.isnan(np.asarray(leaf)).all()]
   if left:
     raise RuntimeError(f'load_pretrained did not fill {len(left)} leaves that the task marks as '
                        f'overwritten (Task.overwritten), e.g. {left[:3]}')

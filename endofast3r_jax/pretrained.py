@@ -70,6 +70,10 @@ def reloc3r(path: str | Path, head: str = 'reloc3r', **overrides: Any) -> tuple[
   return reloc3r_weights.load_reloc3r(path, head=head, **overrides)
 
 
+# Each flow net and the prefix of its config.model.flow file fields (AF-SfMLearner's names).
+FLOW_FILE_PREFIXES = (('optical_flow', 'position'), ('appearance_flow', 'transform'))
+
+
 def _replace(variables: dict, network: str, loaded: dict) -> dict:
   out = {'params': dict(variables['params']), 'batch_stats': dict(variables['batch_stats'])}
   out['params'][network] = loaded['params']
@@ -105,7 +109,7 @@ def load_pretrained(variables: dict, model_config: ml_collections.ConfigDict,
   else:
     log.warning('model.pose.checkpoint is empty: the pose network starts from RANDOM weights')
   flow_cfg = model_config.flow
-  for network, prefix in (('optical_flow', 'position'), ('appearance_flow', 'transform')):
+  for network, prefix in FLOW_FILE_PREFIXES:
     encoder_path = flow_cfg[f'{prefix}_encoder_checkpoint']
     decoder_path = flow_cfg[f'{prefix}_checkpoint']
     if encoder_path:  # the decoder's path too: checkpoint_problems refuses one of the two
@@ -132,7 +136,7 @@ def overwritten_by_load(model_config: ml_collections.ConfigDict,
   prefixes = []
   if model_config.pose.checkpoint:
     prefixes.append('params/pose/')
-  for network, prefix in (('optical_flow', 'position'), ('appearance_flow', 'transform')):
+  for network, prefix in FLOW_FILE_PREFIXES:
     if model_config.flow[f'{prefix}_encoder_checkpoint']:
       prefixes += [f'params/{network}/', f'batch_stats/{network}/']
   depth = bool(model_config.depth.checkpoint)

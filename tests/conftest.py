@@ -3,13 +3,37 @@ what the 1e-4 / 1e-5 tolerances mean), XLA's quick compile (the suite's time is 
 compilation; the subprocess runs below have always used it), a deterministic numpy RNG per
 test, and the environment of the training subprocesses."""
 
+import glob
+import mmap
 import os
 
 os.environ.setdefault('XLA_PYTHON_CLIENT_PREALLOCATE', 'false')
 
 import jax
+import jaxlib
 import numpy as np
 import pytest
+
+from endofast3r_jax import xla_cpu
+
+
+def _jaxlib_knows(flag: str) -> bool:
+  """Whether this jaxlib registers the XLA flag ``--name=value`` (XLA aborts on an unknown one)."""
+  name = flag.lstrip('-').split('=', 1)[0].encode()
+  for path in glob.glob(os.path.join(os.path.dirname(jaxlib.__file__), '*.so')):
+    with open(path, 'rb') as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as m:
+      if m.find(name) >= 0:
+        return True
+  return False
+
+
+# With the backend passes off (below), XLA:CPU's elemental emitters compile the suite's
+# programs 2-3x faster than its fusion emitters (docs/training.md, "Compile time of the test
+# suite"); with the passes on they are slower, so the entry points keep jaxlib's default.
+QUICK_COMPILE_FLAGS = ' '.join(f for f in ('--xla_cpu_use_fusion_emitters=false',)
+                               if _jaxlib_knows(f))
+if QUICK_COMPILE_FLAGS:
+  xla_cpu.add_flag(QUICK_COMPILE_FLAGS)
 
 jax.config.update('jax_default_matmul_precision', 'highest')
 # The default suite's programs compile with fewer of XLA's and LLVM's backend passes
@@ -36,12 +60,13 @@ def rng() -> np.random.Generator:
 
 @pytest.fixture(scope='module')
 def subprocess_env(tmp_path_factory) -> dict[str, str]:
-  """The environment of a test's training subprocesses: CPU, the default device count, and a
-  persistent compilation cache of the module's own (so its later runs do not compile again)."""
+  """The environment of a test's training subprocesses: CPU, the default device count, the
+  suite's quick compile, and a persistent compilation cache of the module's own (so its later
+  runs do not compile again)."""
   e = dict(os.environ)
   e.update(JAX_COMPILATION_CACHE_DIR=str(tmp_path_factory.mktemp('jax_cache')),
            JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS='0',
            JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES='0',
            JAX_DISABLE_MOST_OPTIMIZATIONS='1', JAX_PLATFORMS='cpu')
-  e.pop('XLA_FLAGS', None)
+  e['XLA_FLAGS'] = QUICK_COMPILE_FLAGS
   return e

@@ -8,6 +8,8 @@ run with all real networks are marked slow.
 
 from __future__ import annotations
 
+import os
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -365,6 +367,11 @@ def _relative_errors(new, old) -> list[float]:
   return errors
 
 
+# jaxlib's default emitters, where tests/conftest.py switched them off for the suite.
+DEFAULT_EMITTERS = ({'xla_cpu_use_fusion_emitters': True}
+                    if 'xla_cpu_use_fusion_emitters' in os.environ.get('XLA_FLAGS', '') else {})
+
+
 @pytest.fixture(scope='module')
 def domora_model() -> tuple[EndoFASt3r, dict]:
   """(model, variables at 96x128) of a DoMoRA Reloc3rX (MoRA dropout off: its masks depend on
@@ -384,7 +391,10 @@ def domora_model() -> tuple[EndoFASt3r, dict]:
 def test_frames_encoded_once_give_the_pair_api_step(rng, monkeypatch, order, domora_model):
   """A DoMoRA Reloc3rX (random adapters) with each of the B·F frames encoded once and view 1's
   last decoder layer skipped: the main phase's losses, metrics, outputs and gradients are those
-  of the pair API."""
+  of the pair API.
+
+  Both programs compile with XLA:CPU's fusion emitters, jaxlib's default and the entry points'
+  (tests/conftest.py's quick-compile emitters round the two batchings differently: 1.2e-6)."""
   h, w, b = 96, 128, 2
   config = default.get_config()
   config.data.height, config.data.width = h, w
@@ -399,7 +409,8 @@ def test_frames_encoded_once_give_the_pair_api_step(rng, monkeypatch, order, dom
     fn = lambda p: objective.main_phase_loss(p, variables['batch_stats'], batch,
                                              jax.random.PRNGKey(3), model=model,
                                              options=objective.LossOptions(**config.loss))
-    return jax.jit(jax.value_and_grad(fn, has_aux=True))(params)
+    return jax.jit(jax.value_and_grad(fn, has_aux=True)).lower(params).compile(
+        compiler_options=DEFAULT_EMITTERS)(params)
 
   (loss, aux), grads = step()
   monkeypatch.setattr(objective, '_network_poses', _pair_api_network_poses)

@@ -81,7 +81,8 @@ def _train_rows(workdir):
 def two_device_run(tmp_path_factory, data_root, subprocess_env):
   """(workdir, the running process) of one step on 2 simulated devices, started first."""
   workdir = tmp_path_factory.mktemp('two_devices')
-  env2 = dict(subprocess_env, XLA_FLAGS='--xla_force_host_platform_device_count=2')
+  env2 = dict(subprocess_env, XLA_FLAGS=subprocess_env['XLA_FLAGS'] +
+              ' --xla_force_host_platform_device_count=2')
   run = _start(workdir, data_root, env2)
   yield workdir, run
   if run[0].poll() is None:

@@ -130,7 +130,8 @@ def test_sigkill_mid_epoch_then_resume_is_bitwise_equal(reference_run, tmp_path,
 
 def test_two_devices_match_one_device_and_restore_on_one(reference_run, tmp_path, subprocess_env):
   workdir = tmp_path / 'two_devices'
-  env2 = dict(subprocess_env, XLA_FLAGS='--xla_force_host_platform_device_count=2')
+  env2 = dict(subprocess_env, XLA_FLAGS=subprocess_env['XLA_FLAGS'] +
+              ' --xla_force_host_platform_device_count=2')
   proc = _run(workdir, env2, **NAN, **{'logging.tensorboard': False})
   assert 'data mesh: 2 devices' in proc.stderr
   one, two = _train_rows(reference_run), _train_rows(workdir)
@@ -182,8 +183,13 @@ def test_consecutive_nans_stop_with_a_clear_message(tmp_path, subprocess_env):
 
 def test_the_train_step_compiles_once_beside_the_initialisation(tmp_path, monkeypatch):
   """The step is traced and compiled on a thread while the run initialises; the loop's first
-  step then uses that program, on a fresh run and on a resume, instead of compiling again."""
+  step then uses that program, on a fresh run and on a resume, instead of compiling again. The
+  init is traced once: its shapes and its program come from one trace."""
   events = []
+  traces = []
+  toy_init = training_toy.init_variables
+  monkeypatch.setattr(training_toy, 'init_variables',
+                      lambda rng: traces.append(rng) or toy_init(rng))
 
   def listen(event, duration, **kwargs):
     del duration
@@ -202,9 +208,10 @@ def test_the_train_step_compiles_once_beside_the_initialisation(tmp_path, monkey
   jax.monitoring.register_event_duration_secs_listener(listen)
   try:
     training_toy.run(str(tmp_path), **{'optim.epochs': 1})
-    assert events == once and init_threads == ['MainThread']
+    assert events == once and init_threads == ['MainThread'] and len(traces) == 1
     training_toy.run(str(tmp_path), **{'optim.epochs': 2})  # resumes at step 6
-    assert events == once * 2 and len(init_threads) == 1  # the resume restores instead
+    # The resume restores instead; its init shapes come from jit's cache of the same trace.
+    assert events == once * 2 and len(init_threads) == 1 and len(traces) == 1
   finally:
     jax.monitoring.unregister_event_duration_listener(listen)
   assert [int(r['step']) for r in _train_rows(tmp_path)] == [2, 4, 6, 8, 10, 12]

@@ -349,6 +349,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
 
   # ---------------------------------------------------------------- task and state
   task = task or endofast3r_task(config)
+  # One trace of the init for its shapes here and its program in _initial_variables.
+  task = dataclasses.replace(task, init_variables=jax.jit(task.init_variables))
   steps_per_epoch = task.steps_per_epoch
   total_steps = config.optim.epochs * steps_per_epoch
   init_rng, train_rng = jax.random.split(jax.random.PRNGKey(config.seed))

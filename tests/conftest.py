@@ -30,10 +30,10 @@ def _jaxlib_knows(flag: str) -> bool:
 # With the backend passes off (below), XLA:CPU's elemental emitters compile the suite's
 # programs 2-3x faster than its fusion emitters (docs/training.md, "Compile time of the test
 # suite"); with the passes on they are slower, so the entry points keep jaxlib's default.
-QUICK_COMPILE_FLAGS = ' '.join(f for f in ('--xla_cpu_use_fusion_emitters=false',)
-                               if _jaxlib_knows(f))
-if QUICK_COMPILE_FLAGS:
-  xla_cpu.add_flag(QUICK_COMPILE_FLAGS)
+ELEMENTAL_EMITTERS = '--xla_cpu_use_fusion_emitters=false'
+QUICK_COMPILE_XLA_FLAGS = ELEMENTAL_EMITTERS if _jaxlib_knows(ELEMENTAL_EMITTERS) else ''
+if QUICK_COMPILE_XLA_FLAGS:
+  xla_cpu.add_flag(QUICK_COMPILE_XLA_FLAGS)
 
 jax.config.update('jax_default_matmul_precision', 'highest')
 # The default suite's programs compile with fewer of XLA's and LLVM's backend passes
@@ -68,5 +68,5 @@ def subprocess_env(tmp_path_factory) -> dict[str, str]:
            JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS='0',
            JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES='0',
            JAX_DISABLE_MOST_OPTIMIZATIONS='1', JAX_PLATFORMS='cpu')
-  e['XLA_FLAGS'] = QUICK_COMPILE_FLAGS
+  e['XLA_FLAGS'] = QUICK_COMPILE_XLA_FLAGS
   return e

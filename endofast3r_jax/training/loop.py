@@ -285,9 +285,10 @@ def _initial_variables(task: Task, mesh: step_lib.DataParallel, rng: jax.Array) 
 def _check_loaded(task: Task, variables: PyTree) -> PyTree:
   """``variables`` after ``task.load_pretrained``; a leaf it was to overwrite but left at its
   placeholder (all NaN) is an error, never a silent NaN start."""
-  left = [partition.path_str(path)
-          for path, leaf in jax.tree_util.tree_flatten_with_path(variables)[0]
-          if _skips_init(task, partition.path_str(path), leaf) and np.isnan(np.asarray(leaf)).all()]
+  named = ((partition.path_str(path), leaf)
+           for path, leaf in jax.tree_util.tree_flatten_with_path(variables)[0])
+  left = [name for name, leaf in named
+          if _skips_init(task, name, leaf) and np.isnan(np.asarray(leaf)).all()]
   if left:
     raise RuntimeError(f'load_pretrained did not fill {len(left)} leaves that the task marks as '
                        f'overwritten (Task.overwritten), e.g. {left[:3]}')

@@ -115,6 +115,11 @@ def get_config() -> ml_collections.ConfigDict:
       # Reloc3rX multiplies axis-angle and translation by 0.001 (the reference's
       # convert_pose_to_4x4), which suits a pretrained trunk and SCARED's motion.
       'head_output_scale': 0.001,
+      # True: before the first step, fit the fresh Reloc3rX head to the translation directions
+      # that the checkpoint's own 9-D head reads from the same tokens, at a step length
+      # searched on the reprojection loss of the (calibrated) depth, no rotation; no labels
+      # (pretrained.calibrate_pose_head; docs/training.md). False: the reference's fresh head.
+      'calibrate_head': False,
       'adapter_encoder': adapter_config('domora', POSE_ENCODER_RANKS),
       'adapter_decoder': adapter_config('domora', POSE_DECODER_RANKS),
   })

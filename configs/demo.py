@@ -63,6 +63,9 @@ def get_config():
   # rotation for depths inside [min_depth, max_depth]. Monodepth2's input order lets one forward
   # motion have one sign (README, "The embedded demo").
   pose.head_output_scale = 0.03
+  # The fresh head starts from the foundation model's own translation directions, as the depth
+  # head starts from its depth (docs/training.md, "The embedded demo").
+  pose.calibrate_head = True
   config.loss.pose_input_order = 'temporal'
   pose.adapter_encoder.ranks = (8, 8, 4, 4)
   pose.adapter_decoder.ranks = (4, 4)

@@ -7,7 +7,7 @@ that at reduced size (docs/training.md, "The embedded demo"):
 1. ``python -m endofast3r_jax.data.synthetic --domain foundation`` renders the pretraining
    domain (other textures, lighting and fields of view than the endoscope domain);
 2. this module trains, with the ground truth, a small Depth Anything V2 (``relative`` head,
-   scale-invariant disparity loss, ImageNet-normalised input as DA V2's own
+   affine-invariant disparity loss as DA V2's, ImageNet-normalised input as its own
    preprocessing) and a small Reloc3r (its 9-D + SVD head, images in [-1, 1]; a two-crop
    correspondence pretext, then rotation and translation-direction losses on pairs, both with a
    dense token-flow target through :class:`FlowPretext`) of ``configs/demo.py``'s sizes;
@@ -297,7 +297,7 @@ def predict_disparity(model, params, images_norm: jnp.ndarray) -> jnp.ndarray:
 
 
 def train_depth(model, data, val, *, steps: int, batch: int, learning_rate: float, seed: int,
-                log: Callable[[str], None], loss: str = 'scale') -> tuple[dict, dict]:
+                log: Callable[[str], None], loss: str = 'affine') -> tuple[dict, dict]:
   height, width = data[0].frames.shape[1:3]
   params = model.init(jax.random.key(seed), jnp.zeros((1, height, width, 3)))['params']
 
@@ -485,10 +485,10 @@ def main(argv: Sequence[str] | None = None) -> None:
   parser.add_argument('--pose_steps', type=int, default=1500)
   parser.add_argument('--correspondence_steps', type=int, default=2000,
                       help='pose pretraining stage 1, the two-crop correspondence pretext')
-  parser.add_argument('--depth_loss', choices=tuple(DEPTH_LOSSES), default='scale',
-                      help='scale: the scale-invariant L1 of the shipped model (default); '
-                      'affine: Depth Anything\'s affine-invariant loss, whose disparity keeps '
-                      'a shift that median scaling cannot remove (docs/training.md)')
+  parser.add_argument('--depth_loss', choices=tuple(DEPTH_LOSSES), default='affine',
+                      help='affine: Depth Anything\'s affine-invariant loss, as the real DA V2 '
+                      'and the shipped model (default); its disparity keeps a shift that median '
+                      'scaling cannot remove. scale: a scale-invariant L1 (docs/training.md)')
   parser.add_argument('--batch_size', type=int, default=8)
   parser.add_argument('--learning_rate', type=float, default=3e-4)
   parser.add_argument('--seed', type=int, default=0)
@@ -517,7 +517,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     params, metrics = train_depth(model, *sets(args.data), steps=args.depth_steps,
                                   loss=args.depth_loss, **common)
     write_safetensors(out / DEPTH_FILE, da_weights.depth_anything_state_dict(params), metrics)
-    record['depth'] = {'data': str(args.data), **source, 'steps': args.depth_steps,
+    record['depth'] = {'data': str(args.data), **source, 'loss': args.depth_loss,
+                       'steps': args.depth_steps,
                        'output_median': OUTPUT_MEDIAN, 'val': metrics}
     print(f'wrote {out / DEPTH_FILE}: val {metrics}')
   if args.only in (None, 'pose'):

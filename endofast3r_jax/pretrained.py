@@ -22,10 +22,13 @@ from typing import Any
 import flax.linen as nn
 from flax import traverse_util
 import jax
+import jax.numpy as jnp
 import ml_collections
 import numpy as np
+import optax
 
 from endofast3r_jax import geometry
+from endofast3r_jax import losses
 from endofast3r_jax import preflight
 from endofast3r_jax.models import endofast3r as model_lib
 from endofast3r_jax.models import reloc3r as reloc3r_model
@@ -221,3 +224,108 @@ def calibrate_depth_head(variables: dict, model: model_lib.EndoFASt3r,
   head = {**variables['params']['depth']['head'], 'conv3': conv3}
   depth = {**variables['params']['depth'], 'head': head}
   return {**variables, 'params': {**variables['params'], 'depth': depth}}
+
+
+# ---------------------------------------------------------------- Reloc3rX head calibration
+
+# Step lengths tried by step_length, as fractions of the target view's median depth.
+STEP_GRID = np.geomspace(1e-4, 0.3, 25)
+POSE_FIT_STEPS = 300
+POSE_FIT_LEARNING_RATE = 2e-3
+
+
+def pair_directions(tokens: jnp.ndarray, reloc3r_head: dict, grid: tuple[int, int],
+                    head_width: int) -> np.ndarray:
+  """Unit translations [P, 3] that Reloc3r's own 9-D head reads from the pairs' tokens."""
+  head = reloc3r_model.PoseHead('reloc3r', head_width)
+  t = np.asarray(head.apply({'params': reloc3r_head}, tokens, grid))[:, :3, 3].astype(np.float64)
+  return t / np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-12)
+
+
+def step_length(first01: jnp.ndarray, second01: jnp.ndarray, depth: jnp.ndarray,
+                K: jnp.ndarray, directions: np.ndarray) -> float:
+  """The translation length, in the depth's units, that best warps each pair's view 1 into its
+  view 2 along ``directions`` [P, 3] with no rotation: the reprojection loss (0.9 MS-SSIM +
+  0.1 L1) over ``STEP_GRID`` × the median of ``depth`` [P, H, W], view 2's. No label is used.
+  """
+  @jax.jit
+  def loss(length, first01, second01, depth, K, directions):
+    T = geometry.pose_from_axis_angle(jnp.zeros_like(directions), length * directions)
+    warped = geometry.warp_by_depth(first01, depth, K, jnp.linalg.inv(K), T)
+    return losses.reprojection_loss(warped, second01, jnp.ones_like(second01[..., :1]))
+
+  lengths = STEP_GRID * float(jnp.median(depth))
+  directions = jnp.asarray(directions, jnp.float32)
+  values = [float(loss(jnp.float32(length), first01, second01, depth, K, directions))
+            for length in lengths]
+  return float(lengths[int(np.argmin(values))])
+
+
+def fit_pose_head(head_params: dict, tokens: jnp.ndarray, grid: tuple[int, int],
+                  pose_cfg: ml_collections.ConfigDict, target: jnp.ndarray,
+                  points: jnp.ndarray) -> tuple[dict, float]:
+  """Reloc3rX head params whose poses of ``tokens`` best move ``points`` [Q, 3] (view-2 camera
+  coordinates) as the ``target`` poses [P, 4, 4] do; returns (params, the RMS error relative
+  to the targets' mean translation). Adam, full batch."""
+  head = reloc3r_model.PoseHead(pose_cfg.head, pose_cfg.head_width,
+                                output_scale=float(pose_cfg.head_output_scale))
+  def error(params, tokens, target, points):
+    scale = jnp.mean(jnp.linalg.norm(target[:, :3, 3], axis=-1))
+    pred = head.apply({'params': params}, tokens, grid)
+    offset = jnp.einsum('pij,qj->pqi', pred[:, :3, :3] - target[:, :3, :3], points)
+    return jnp.mean(jnp.sum((offset + (pred - target)[:, None, :3, 3]) ** 2, -1)) / scale ** 2
+
+  tx = optax.adam(POSE_FIT_LEARNING_RATE)
+
+  @jax.jit
+  def step(params, opt_state, *data):
+    value, grads = jax.value_and_grad(error)(params, *data)
+    updates, opt_state = tx.update(grads, opt_state, params)
+    return optax.apply_updates(params, updates), opt_state, value
+
+  params, opt_state = head_params, tx.init(head_params)
+  for _ in range(POSE_FIT_STEPS):
+    params, opt_state, _ = step(params, opt_state, tokens, target, points)
+  return params, float(jnp.sqrt(jax.jit(error)(params, tokens, target, points)))
+
+
+def calibrate_pose_head(variables: dict, model: model_lib.EndoFASt3r,
+                        pose_cfg: ml_collections.ConfigDict, first01: np.ndarray,
+                        second01: np.ndarray, K: np.ndarray) -> dict:
+  """``variables`` with the fresh Reloc3rX head fitted to the foundation model's own reading
+  of the pairs (``first01``, ``second01``) [P, H, W, 3] in [0, 1], intrinsics ``K`` [P, 3, 3]:
+  the translation direction of Reloc3r's 9-D head (from ``pose_cfg.checkpoint``) on the same
+  tokens, at the :func:`step_length` of the calibrated depth, and no rotation. No label is
+  used. DoMoRA starts at zero, so the tokens are the foundation model's
+  (docs/training.md, "The embedded demo")."""
+  frames = jnp.asarray(np.concatenate([first01, second01]), jnp.float32)
+  pairs = len(first01)
+  first, second = np.arange(pairs), np.arange(pairs, 2 * pairs)
+  tokens = jax.jit(lambda v, x: model.apply(v, x, first, second, method=model.pair_tokens))(
+      variables, frames)
+  grid = (pose_cfg.image_height // model.pose.patch_size,
+          pose_cfg.image_width // model.pose.patch_size)
+  _, foundation = reloc3r(pose_cfg.checkpoint, head='reloc3r', **{
+      k: pose_cfg[k] for k in ('enc_width', 'enc_depth', 'enc_heads', 'dec_width', 'dec_depth',
+                               'dec_heads', 'head_width')})
+  directions = pair_directions(tokens, foundation['params']['head'], grid, pose_cfg.head_width)
+  disparity = jax.jit(lambda v, x: model.apply(v, x, method=model.disparities)[0][..., 0])
+  _, depth = geometry.disp_to_depth(disparity(variables, frames[pairs:]), model.min_depth,
+                                    model.max_depth)
+  K = jnp.asarray(K, jnp.float32)
+  length = step_length(frames[:pairs], frames[pairs:], depth, K, directions)
+  target = geometry.pose_from_axis_angle(jnp.zeros((pairs, 3)),
+                                         length * jnp.asarray(directions, jnp.float32))
+  # Points at the median depth on a 4 x 5 grid of view 2's pixels.
+  height, width = first01.shape[1:3]
+  ys, xs = np.meshgrid(np.linspace(0, height - 1, 4), np.linspace(0, width - 1, 5), indexing='ij')
+  pixels = np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)], -1)
+  points = jnp.asarray(pixels @ np.linalg.inv(np.asarray(K[0], np.float64)).T
+                       * float(jnp.median(depth)), jnp.float32)
+  head, error = fit_pose_head(variables['params']['pose']['head'], tokens, grid, pose_cfg,
+                              target, points)
+  log.info('model.pose.calibrate_head: the Reloc3rX head reads Reloc3r\'s directions at a step '
+           'of %.4g (%.3g of the median depth), RMS error %.3f (%d training pairs)', length,
+           length / float(jnp.median(depth)), error, pairs)
+  pose = {**variables['params']['pose'], 'head': head}
+  return {**variables, 'params': {**variables['params'], 'pose': pose}}

@@ -49,6 +49,7 @@ def tiny_config(data_root: str, **overrides):
   c.trainable = default.get_config().trainable  # the paper's partition
   c.optim.hold_steps = default.get_config().optim.hold_steps  # every network from step 1
   c.model.depth.calibrate_head = False  # random weights: nothing to re-read
+  c.model.pose.calibrate_head = False
   c.optim.batch_size = 2
   c.optim.epochs = 1
   c.optim.steps_per_epoch = 1

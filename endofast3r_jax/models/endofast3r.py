@@ -63,8 +63,17 @@ class EndoFASt3r(nn.Module):
     """[P, 4, 4]: pair p's transform from frames01[second[p]]'s camera coordinates into
     frames01[first[p]]'s, for distinct frames [M, H, W, 3] in [0, 1] and static pair indices;
     each frame is preprocessed and encoded once."""
-    prep = self.pose_preprocess or (lambda x: 2.0 * x - 1.0)
-    return self.pose.pair_poses(prep(frames01), first, second, train=train)['pose']
+    return self.pose.pair_poses(self._pose_input(frames01), first, second, train=train)['pose']
+
+  def pair_tokens(self, frames01: jnp.ndarray, first: Sequence[int],
+                  second: Sequence[int]) -> jnp.ndarray:
+    """View 2's last decoder tokens [P, N, dec_width] of the pairs of :meth:`relative_poses`:
+    what the pose head reads."""
+    return self.pose.pair_poses(self._pose_input(frames01), first, second,
+                                tokens=True)['tokens'][1]
+
+  def _pose_input(self, frames01: jnp.ndarray) -> jnp.ndarray:
+    return (self.pose_preprocess or (lambda x: 2.0 * x - 1.0))(frames01)
 
   def relative_pose(self, view1_01: jnp.ndarray, view2_01: jnp.ndarray,
                     train: bool = False) -> jnp.ndarray:

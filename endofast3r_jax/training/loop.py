@@ -43,6 +43,7 @@ from endofast3r_jax.training import state as state_lib
 from endofast3r_jax.training import step as step_lib
 
 CALIBRATION_FRAMES = 16  # training frames that model.depth.calibrate_head fits the head on
+POSE_CALIBRATION_SAMPLES = 32  # training samples whose pairs model.pose.calibrate_head fits on
 
 PyTree = Any
 log = logging.getLogger(__name__)
@@ -85,6 +86,22 @@ class Task:
   overwritten: Callable[[str], bool] = lambda path: False
 
 
+def _calibration_pairs(batches: list[dict[str, np.ndarray]], frame_ids: tuple[int, ...],
+                       pose_input_order: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+  """(view 1, view 2 [P, H, W, 3], K [P, 3, 3]) of every (source, target) pair of ``batches``,
+  in the order the objective feeds the pose network (``loss.pose_input_order``)."""
+  first, second, K = [], [], []
+  for batch in batches:
+    target = batch['frames'][:, 0]
+    for j, frame_id in enumerate(frame_ids[1:], start=1):
+      source = batch['frames'][:, j]
+      later = pose_input_order == 'temporal' and frame_id > 0
+      first.append(target if later else source)
+      second.append(source if later else target)
+      K.append(batch['K'])
+  return np.concatenate(first), np.concatenate(second), np.concatenate(K)
+
+
 def endofast3r_task(config: ml_collections.ConfigDict) -> Task:
   """The real task: Endo-FASt3r's model, objective and data pipeline from ``config``."""
   # pylint: disable=g-import-not-at-top
@@ -106,14 +123,24 @@ def endofast3r_task(config: ml_collections.ConfigDict) -> Task:
 
   def load_pretrained(variables):
     variables = pretrained.load_pretrained(variables, config.model, config.init_from)
-    if not config.model.depth.calibrate_head:
+    calibrate_depth, calibrate_pose = (config.model.depth.calibrate_head,
+                                       config.model.pose.calibrate_head)
+    if not (calibrate_depth or calibrate_pose):
       return variables
     # The same frames on every process: the first batches of process 0's stream.
-    batches = pipeline.train_batches(
+    batches = list(pipeline.train_batches(
         config, start_step=0, process_index=0, process_count=1,
-        num_steps=-(-CALIBRATION_FRAMES // config.optim.batch_size))
-    frames = np.concatenate([batch['frames'][:, 0] for batch in batches])
-    return pretrained.calibrate_depth_head(variables, model, frames)
+        num_steps=-(-max(CALIBRATION_FRAMES, POSE_CALIBRATION_SAMPLES * calibrate_pose)
+                    // config.optim.batch_size)))
+    if calibrate_depth:
+      frames = np.concatenate([batch['frames'][:, 0] for batch in batches])[:CALIBRATION_FRAMES]
+      variables = pretrained.calibrate_depth_head(variables, model, frames)
+    if calibrate_pose:
+      first, second, K = _calibration_pairs(batches, tuple(config.data.frame_ids),
+                                            config.loss.pose_input_order)
+      variables = pretrained.calibrate_pose_head(variables, model, config.model.pose, first,
+                                                 second, K)
+    return variables
 
   return Task(
       init_variables=lambda rng: endofast3r.init_variables(model, rng, config),

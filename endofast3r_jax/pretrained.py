@@ -15,6 +15,7 @@ Nothing is downloaded: pass the path of a file you have.
 from __future__ import annotations
 
 from collections.abc import Callable
+import functools
 import logging
 from pathlib import Path
 from typing import Any
@@ -207,15 +208,27 @@ def fit_sigmoid_head(logits: np.ndarray, min_depth: float, max_depth: float) -> 
   return best[1], best[2]
 
 
+@functools.partial(jax.jit, static_argnums=0)
+def _finest_disparity_chunk(model: model_lib.EndoFASt3r, variables: dict,
+                            frames01: jnp.ndarray) -> jnp.ndarray:
+  return model.apply(variables, frames01, method=model.disparities)[0][..., 0]
+
+
+def finest_disparity(model: model_lib.EndoFASt3r, variables: dict,
+                     frames01: np.ndarray, chunk: int = 8) -> np.ndarray:
+  """The sigmoid head's finest disparity [N, H, W] of frames [N, H, W, 3] in [0, 1], in chunks
+  of ``chunk`` frames (one program for both calibrations)."""
+  return np.concatenate([np.asarray(_finest_disparity_chunk(model, variables,
+                                                            frames01[i:i + chunk]))
+                         for i in range(0, len(frames01), chunk)])
+
+
 def calibrate_depth_head(variables: dict, model: model_lib.EndoFASt3r,
                          frames01: np.ndarray) -> dict:
   """``variables`` with the depth head's last conv mapped to a·z + b (:func:`fit_sigmoid_head`
   on the head's logits over ``frames01`` [N, H, W, 3]); no label is used. A positive a keeps
   the depth order of every pixel."""
-  disparity = jax.jit(lambda v, x: model.apply(v, x, method=model.disparities)[0])
-  p = np.concatenate([np.asarray(disparity(variables, frames01[i:i + 8]))[..., 0]
-                      for i in range(0, len(frames01), 8)]).astype(np.float64)
-  p = np.clip(p, 1e-7, 1 - 1e-7)
+  p = np.clip(finest_disparity(model, variables, frames01).astype(np.float64), 1e-7, 1 - 1e-7)
   a, b = fit_sigmoid_head(np.log(p) - np.log1p(-p), model.min_depth, model.max_depth)
   log.info('model.depth.calibrate_head: the sigmoid head reads %.2f z %+.2f of its logits z '
            '(fitted on %d training frames)', a, b, len(frames01))
@@ -238,12 +251,13 @@ def pair_directions(tokens: jnp.ndarray, reloc3r_head: dict, grid: tuple[int, in
                     head_width: int) -> np.ndarray:
   """Unit translations [P, 3] that Reloc3r's own 9-D head reads from the pairs' tokens."""
   head = reloc3r_model.PoseHead('reloc3r', head_width)
-  t = np.asarray(head.apply({'params': reloc3r_head}, tokens, grid))[:, :3, 3].astype(np.float64)
+  poses = jax.jit(lambda p, x: head.apply({'params': p}, x, grid))(reloc3r_head, tokens)
+  t = np.asarray(poses)[:, :3, 3].astype(np.float64)
   return t / np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-12)
 
 
-def step_length(first01: jnp.ndarray, second01: jnp.ndarray, depth: jnp.ndarray,
-                K: jnp.ndarray, directions: np.ndarray) -> float:
+def step_length(first01: np.ndarray, second01: np.ndarray, depth: np.ndarray,
+                K: np.ndarray, directions: np.ndarray) -> float:
   """The translation length, in the depth's units, that best warps each pair's view 1 into its
   view 2 along ``directions`` [P, 3] with no rotation: the reprojection loss (0.9 MS-SSIM +
   0.1 L1) over ``STEP_GRID`` × the median of ``depth`` [P, H, W], view 2's. No label is used.
@@ -254,9 +268,10 @@ def step_length(first01: jnp.ndarray, second01: jnp.ndarray, depth: jnp.ndarray,
     warped = geometry.warp_by_depth(first01, depth, K, jnp.linalg.inv(K), T)
     return losses.reprojection_loss(warped, second01, jnp.ones_like(second01[..., :1]))
 
-  lengths = STEP_GRID * float(jnp.median(depth))
-  directions = jnp.asarray(directions, jnp.float32)
-  values = [float(loss(jnp.float32(length), first01, second01, depth, K, directions))
+  lengths = STEP_GRID * float(np.median(depth))
+  first01, second01, depth, K, directions = (jnp.asarray(x, jnp.float32) for x in (
+      first01, second01, depth, K, directions))
+  values = [float(loss(np.float32(length), first01, second01, depth, K, directions))
             for length in lengths]
   return float(lengths[int(np.argmin(values))])
 
@@ -266,7 +281,7 @@ def fit_pose_head(head_params: dict, tokens: jnp.ndarray, grid: tuple[int, int],
                   points: jnp.ndarray) -> tuple[dict, float]:
   """Reloc3rX head params whose poses of ``tokens`` best move ``points`` [Q, 3] (view-2 camera
   coordinates) as the ``target`` poses [P, 4, 4] do; returns (params, the RMS error relative
-  to the targets' mean translation). Adam, full batch."""
+  to the targets' mean translation at the last step). Adam, full batch."""
   head = reloc3r_model.PoseHead(pose_cfg.head, pose_cfg.head_width,
                                 output_scale=float(pose_cfg.head_output_scale))
   def error(params, tokens, target, points):
@@ -283,10 +298,10 @@ def fit_pose_head(head_params: dict, tokens: jnp.ndarray, grid: tuple[int, int],
     updates, opt_state = tx.update(grads, opt_state, params)
     return optax.apply_updates(params, updates), opt_state, value
 
-  params, opt_state = head_params, tx.init(head_params)
+  params, opt_state = head_params, jax.jit(tx.init)(head_params)
   for _ in range(POSE_FIT_STEPS):
-    params, opt_state, _ = step(params, opt_state, tokens, target, points)
-  return params, float(jnp.sqrt(jax.jit(error)(params, tokens, target, points)))
+    params, opt_state, value = step(params, opt_state, tokens, target, points)
+  return params, float(np.sqrt(value))
 
 
 def calibrate_pose_head(variables: dict, model: model_lib.EndoFASt3r,
@@ -298,34 +313,32 @@ def calibrate_pose_head(variables: dict, model: model_lib.EndoFASt3r,
   tokens, at the :func:`step_length` of the calibrated depth, and no rotation. No label is
   used. DoMoRA starts at zero, so the tokens are the foundation model's
   (docs/training.md, "The embedded demo")."""
-  frames = jnp.asarray(np.concatenate([first01, second01]), jnp.float32)
   pairs = len(first01)
   first, second = np.arange(pairs), np.arange(pairs, 2 * pairs)
   tokens = jax.jit(lambda v, x: model.apply(v, x, first, second, method=model.pair_tokens))(
-      variables, frames)
+      variables, np.concatenate([first01, second01]).astype(np.float32))
   grid = (pose_cfg.image_height // model.pose.patch_size,
           pose_cfg.image_width // model.pose.patch_size)
   _, foundation = reloc3r(pose_cfg.checkpoint, head='reloc3r', **{
       k: pose_cfg[k] for k in ('enc_width', 'enc_depth', 'enc_heads', 'dec_width', 'dec_depth',
                                'dec_heads', 'head_width')})
   directions = pair_directions(tokens, foundation['params']['head'], grid, pose_cfg.head_width)
-  disparity = jax.jit(lambda v, x: model.apply(v, x, method=model.disparities)[0][..., 0])
-  _, depth = geometry.disp_to_depth(disparity(variables, frames[pairs:]), model.min_depth,
-                                    model.max_depth)
-  K = jnp.asarray(K, jnp.float32)
-  length = step_length(frames[:pairs], frames[pairs:], depth, K, directions)
-  target = geometry.pose_from_axis_angle(jnp.zeros((pairs, 3)),
-                                         length * jnp.asarray(directions, jnp.float32))
+  _, depth = geometry.disp_to_depth(finest_disparity(model, variables, second01),
+                                    model.min_depth, model.max_depth)
+  median_depth = float(np.median(depth))
+  length = step_length(first01, second01, depth, K, directions)
+  target = np.tile(np.eye(4, dtype=np.float32), (pairs, 1, 1))
+  target[:, :3, 3] = length * directions
   # Points at the median depth on a 4 x 5 grid of view 2's pixels.
   height, width = first01.shape[1:3]
   ys, xs = np.meshgrid(np.linspace(0, height - 1, 4), np.linspace(0, width - 1, 5), indexing='ij')
   pixels = np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)], -1)
-  points = jnp.asarray(pixels @ np.linalg.inv(np.asarray(K[0], np.float64)).T
-                       * float(jnp.median(depth)), jnp.float32)
+  points = (pixels @ np.linalg.inv(np.asarray(K[0], np.float64)).T * median_depth).astype(
+      np.float32)
   head, error = fit_pose_head(variables['params']['pose']['head'], tokens, grid, pose_cfg,
                               target, points)
   log.info('model.pose.calibrate_head: the Reloc3rX head reads Reloc3r\'s directions at a step '
            'of %.4g (%.3g of the median depth), RMS error %.3f (%d training pairs)', length,
-           length / float(jnp.median(depth)), error, pairs)
+           length / median_depth, error, pairs)
   pose = {**variables['params']['pose'], 'head': head}
   return {**variables, 'params': {**variables['params'], 'pose': pose}}

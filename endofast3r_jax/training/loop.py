@@ -128,10 +128,11 @@ def endofast3r_task(config: ml_collections.ConfigDict) -> Task:
     if not (calibrate_depth or calibrate_pose):
       return variables
     # The same frames on every process: the first batches of process 0's stream.
+    samples = max(CALIBRATION_FRAMES if calibrate_depth else 0,
+                  POSE_CALIBRATION_SAMPLES if calibrate_pose else 0)
     batches = list(pipeline.train_batches(
         config, start_step=0, process_index=0, process_count=1,
-        num_steps=-(-max(CALIBRATION_FRAMES, POSE_CALIBRATION_SAMPLES * calibrate_pose)
-                    // config.optim.batch_size)))
+        num_steps=-(-samples // config.optim.batch_size)))
     if calibrate_depth:
       frames = np.concatenate([batch['frames'][:, 0] for batch in batches])[:CALIBRATION_FRAMES]
       variables = pretrained.calibrate_depth_head(variables, model, frames)

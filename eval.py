@@ -48,7 +48,9 @@ _CHECKPOINT = flags.DEFINE_string('checkpoint', None, 'Run workdir or its checkp
 _WEIGHTS = flags.DEFINE_string('weights_folder', None, 'The released Endo-FASt3r folder '
                                '(depth_model.pth, pose.pth, the four flow-net files).')
 _STEP = flags.DEFINE_string('step', None, 'Checkpoint step: a number, "best", or latest if unset.')
-_OUT = flags.DEFINE_string('out', None, 'Report folder (default: the checkpoint directory).')
+_OUT = flags.DEFINE_string('out', None, 'Report folder (default: the checkpoint directory, or '
+                           'its eval_step_<N> with --step, so that the latest step\'s report '
+                           'stays).')
 _ZERO_SHOT = flags.DEFINE_enum('zero_shot', None, ['dav2', 'reloc3r'],
                                'Evaluate an official foundation model with no training.')
 _DAV2 = flags.DEFINE_string('dav2_checkpoint', None, 'depth_anything_v2_vits.pth or HF safetensors.')
@@ -104,7 +106,15 @@ def _predictors(config):
   trained = _trained(config)
   zero_shot = [_zero_shot(config, m) for m, path in (('dav2', _DAV2.value),
                                                      ('reloc3r', _RELOC3R.value)) if path]
-  return [trained, *zero_shot], _OUT.value or _CHECKPOINT.value or 'runs/released_weights'
+  return [trained, *zero_shot], _OUT.value or _default_out()
+
+
+def _default_out() -> str:
+  if not _CHECKPOINT.value:
+    return 'runs/released_weights'
+  if _STEP.value is None:
+    return _CHECKPOINT.value
+  return os.path.join(_CHECKPOINT.value, f'eval_step_{_STEP.value}')
 
 
 def _trained(config):
@@ -120,7 +130,8 @@ def _trained(config):
     step = int(step) if step is not None and step.isdigit() else step
     model, variables, built = predictors.load_trained(config, _CHECKPOINT.value, step,
                                                       merge_adapters=_MERGE.value)
-    name = f'Endo-FASt3r ({_CHECKPOINT.value})'
+    name = (f'Endo-FASt3r ({_CHECKPOINT.value})' if step is None
+            else f'Endo-FASt3r ({_CHECKPOINT.value}, step {step})')
   predictor = predictors.trained(built, model, variables, name=name)
   total, trainable = predictors.depth_parameter_counts(variables, config)
   import numpy as np

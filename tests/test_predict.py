@@ -49,16 +49,20 @@ def demo_run(tmp_path_factory):
   return config, root / 'work', data
 
 
-def test_eval_on_demo_checkpoint_prints_table(demo_run, tmp_path):
+def test_eval_on_demo_checkpoint_prints_table(demo_run):
   config, work, data = demo_run
   out = subprocess.run(
       [sys.executable, 'eval.py', '--config', 'configs/demo.py', '--checkpoint', str(work),
-       f'--config.data.root={data}', f'--out={tmp_path}', '--config.eval.batch_size=4'],
+       '--step', '0', f'--config.data.root={data}', '--config.eval.batch_size=4'],
       capture_output=True, text=True, cwd=REPO, timeout=600)
   assert out.returncode == 0, out.stderr[-3000:]
   assert '| Dataset | Method | AbsRel↓ | SqRel↓ | RMSE↓ | δ↑ | ATE-T1↓ | ATE-T2↓' in out.stdout
-  assert '| synthetic |' in out.stdout and '| synthetic 1 |' in out.stdout
-  results = json.loads((tmp_path / 'eval_results.json').read_text())
+  assert f'| synthetic | Endo-FASt3r ({work}, step 0) |' in out.stdout
+  assert '| synthetic 1 |' in out.stdout
+  # A --step report goes beside the run's own, which it must not overwrite.
+  report = work / 'eval_step_0'
+  assert not (work / 'eval_results.json').exists()
+  results = json.loads((report / 'eval_results.json').read_text())
   depth = results['depth']['synthetic']
   assert depth['num_frames'] == 6 and 0.0 <= depth['a1'] <= 1.0 and depth['abs_rel'] > 0.0
   pose = results['pose']['synthetic']['1']
@@ -74,8 +78,8 @@ def test_eval_on_demo_checkpoint_prints_table(demo_run, tmp_path):
   np.testing.assert_allclose(results['total_m'], sum(sizes.values()) / 1e6, rtol=1e-9)
   np.testing.assert_allclose(results['train_m'],
                              sum(n for p, n in sizes.items() if trains(p)) / 1e6, rtol=1e-9)
-  assert (tmp_path / 'eval_results.md').read_text().startswith('| Dataset | Method |')
-  exported = tmp_path / 'eval_exports'
+  assert (report / 'eval_results.md').read_text().startswith('| Dataset | Method |')
+  exported = report / 'eval_exports'
   assert cv2.imread(str(exported / 'trajectories' / 'synthetic_sq1.png')) is not None
   stamps, c2w = stereomis.read_tum(str(exported / 'trajectories' / 'synthetic_sq1_pred.tum'))
   assert c2w.shape == (8, 4, 4)

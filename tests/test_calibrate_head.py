@@ -180,9 +180,13 @@ def test_pose_calibration_reads_the_checkpoint_heads_directions_and_changes_only
   foundation.write_safetensors(path, reloc3r_weights.reloc3r_state_dict(source_params), {})
   config.model.pose.checkpoint = str(path)
   model = endofast3r.build_model(config)
-  variables = jax.jit(lambda key: endofast3r.init_variables(model, key, config))(
-      jax.random.key(0))
-  variables = pretrained.load_pretrained(variables, config.model)
+  # The depth and pose networks only: the calibration reads nothing else, and the flow nets'
+  # init compiles for longer than the rest of the test.
+  view = model.pose_preprocess(dummy)
+  variables = pretrained.load_pretrained({'params': {
+      'depth': jax.jit(model.depth.init)(jax.random.key(0), dummy)['params'],
+      'pose': jax.jit(model.pose.init)(jax.random.key(1), view, view)['params'],
+  }, 'batch_stats': {}}, config.model)
   frames = jnp.asarray(scipy.ndimage.gaussian_filter(
       rng.uniform(0, 1, (12, height, width, 3)), (0, 3, 3, 0)) * 3 - 1, jnp.float32)
   frames = jnp.clip(frames, 0.0, 1.0)

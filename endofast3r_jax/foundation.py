@@ -45,6 +45,7 @@ from endofast3r_jax.data import synthetic
 from endofast3r_jax.evaluation import depth_metrics
 from endofast3r_jax.models import depth_anything
 from endofast3r_jax.models import reloc3r
+from endofast3r_jax.training import optim
 from endofast3r_jax.weights import depth_anything as da_weights
 from endofast3r_jax.weights import reloc3r as reloc3r_weights
 
@@ -255,13 +256,7 @@ def fit(loss_fn: Callable, params, batches: Callable[[np.random.Generator], tupl
   schedule = optax.warmup_cosine_decay_schedule(0.0, learning_rate, max(1, steps // 20), steps)
   tx = optax.chain(optax.clip_by_global_norm(1.0), optax.adamw(schedule, weight_decay=1e-4))
   opt_state = tx.init(params)
-
-  @jax.jit
-  def step(params, opt_state, *batch):
-    loss, grads = jax.value_and_grad(loss_fn)(params, *batch)
-    updates, opt_state = tx.update(grads, opt_state, params)
-    return optax.apply_updates(params, updates), opt_state, loss
-
+  step = optim.jitted_update(loss_fn, tx)
   rng = np.random.default_rng(seed)
   start, window = time.perf_counter(), []
   for i in range(steps):

@@ -33,6 +33,7 @@ from endofast3r_jax import losses
 from endofast3r_jax import preflight
 from endofast3r_jax.models import endofast3r as model_lib
 from endofast3r_jax.models import reloc3r as reloc3r_model
+from endofast3r_jax.training import optim
 from endofast3r_jax.weights import af_sfmlearner, common
 from endofast3r_jax.weights import depth_anything as da_weights
 from endofast3r_jax.weights import endofast3r as released
@@ -291,13 +292,7 @@ def fit_pose_head(head_params: dict, tokens: jnp.ndarray, grid: tuple[int, int],
     return jnp.mean(jnp.sum((offset + (pred - target)[:, None, :3, 3]) ** 2, -1)) / scale ** 2
 
   tx = optax.adam(POSE_FIT_LEARNING_RATE)
-
-  @jax.jit
-  def step(params, opt_state, *data):
-    value, grads = jax.value_and_grad(error)(params, *data)
-    updates, opt_state = tx.update(grads, opt_state, params)
-    return optax.apply_updates(params, updates), opt_state, value
-
+  step = optim.jitted_update(error, tx)
   params, opt_state = head_params, jax.jit(tx.init)(head_params)
   for _ in range(POSE_FIT_STEPS):
     params, opt_state, value = step(params, opt_state, tokens, target, points)

@@ -16,6 +16,7 @@ it would drift from the epoch-based StepLR, which depends on the step alone.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -48,6 +49,20 @@ def step_lr_schedule(learning_rate: float, lr_step_epochs: int, lr_gamma: float,
   return optax.exponential_decay(
       init_value=learning_rate, transition_steps=lr_step_epochs * steps_per_epoch,
       decay_rate=lr_gamma, staircase=True)
+
+
+def jitted_update(loss_fn: Callable[..., jax.Array],
+                  tx: optax.GradientTransformation) -> Callable[..., tuple]:
+  """``step(params, opt_state, *data) -> (params, opt_state, loss)``: one jitted update of
+  ``tx`` on ``loss_fn(params, *data)``, for the small fits outside the train step (the mini
+  foundation pretraining, the Reloc3rX head calibration)."""
+  @jax.jit
+  def step(params, opt_state, *data):
+    loss, grads = jax.value_and_grad(loss_fn)(params, *data)
+    updates, opt_state = tx.update(grads, opt_state, params)
+    return optax.apply_updates(params, updates), opt_state, loss
+
+  return step
 
 
 def schedule_from_config(optim_cfg: ml_collections.ConfigDict,

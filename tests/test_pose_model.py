@@ -82,34 +82,32 @@ def _flops(fn, *args) -> float:
   return float((cost[0] if isinstance(cost, (list, tuple)) else cost)['flops'])
 
 
-def _assert_float32_close(ours: np.ndarray, expected: np.ndarray) -> None:
-  """Within float32 noise of two programs: the largest difference 5e-6 and the mean 1e-6 of
-  the largest magnitude."""
-  scale, difference = np.abs(expected).max(), np.abs(ours - expected)
-  assert difference.max() <= 5e-6 * scale and difference.mean() <= 1e-6 * scale, (
-      difference.max(), difference.mean(), scale)
-
-
 def test_pair_poses_encode_each_view_once_and_equal_the_pair_api(views, variables):
   """Four pairs of three distinct views, each view encoded once: the poses and tokens of the
   pair API on the gathered views. Without tokens (view 1's last decoder layer skipped) the
   poses are the same, and XLA counts fewer FLOPs at each step.
 
-  The two paths are different float32 programs: on one CPU they agreed to 1e-6, on another to
-  4.5e-6 at |tokens| <= 3.3 (mean 8e-7). A wrong pair or a skipped layer moves them by O(1)."""
+  XLA:CPU's matmuls round by their row count, so the values are compared with the distinct
+  views padded to the 2 x 4 rows that the pair API encodes (on this project's machine every
+  output is then the same to the bit; unpadded, the 3 rows' encoding differed by 4.5e-6 at
+  |tokens| <= 3.3 on one CPU and by less than 1e-6 on another)."""
   model = Reloc3r(head='reloc3r', **SMALLER)
   distinct = jnp.concatenate([views[0], views[1][:1]])
   first, second = (0, 1, 2, 0), (2, 2, 0, 1)
   gathered = distinct[np.array(first)], distinct[np.array(second)]
   pair_api = lambda v: model.apply(v, *gathered)
-  pairs = lambda tokens: lambda v: model.apply(v, distinct, first, second, tokens=tokens,
-                                               method=Reloc3r.pair_poses)
-  ref, full, lean = (jax.jit(f)(variables) for f in (pair_api, pairs(True), pairs(False)))
+  pairs = lambda frames, tokens: lambda v: model.apply(v, frames, first, second, tokens=tokens,
+                                                       method=Reloc3r.pair_poses)
+  padded = jnp.concatenate([distinct, jnp.zeros((5,) + distinct.shape[1:])])
+  ref, full, lean = (jax.jit(f)(variables) for f in (
+      pair_api, pairs(padded, True), pairs(padded, False)))
   assert set(lean) == {'pose'}
-  for ours, expected in zip((*full['tokens'], full['pose'], lean['pose']),
-                            (*ref['tokens'], ref['pose'], full['pose'])):
-    _assert_float32_close(np.asarray(ours), np.asarray(expected))
-  flops = [_flops(f, variables) for f in (pair_api, pairs(True), pairs(False))]
+  for ours, expected in zip(full['tokens'], ref['tokens']):
+    np.testing.assert_allclose(np.asarray(ours), np.asarray(expected), atol=1e-6)
+  np.testing.assert_allclose(np.asarray(full['pose']), np.asarray(ref['pose']), atol=1e-6)
+  np.testing.assert_allclose(np.asarray(lean['pose']), np.asarray(full['pose']), atol=1e-6)
+  flops = [_flops(f, variables) for f in (pair_api, pairs(distinct, True),
+                                          pairs(distinct, False))]
   assert flops[0] > flops[1] > flops[2], flops
 
 

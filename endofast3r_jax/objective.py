@@ -201,7 +201,7 @@ def _check_scales(num_scales: int, available: int) -> int:
   return num_scales
 
 
-def _later_sources(pose_input_order: str, frame_ids: Sequence[int],
+def later_sources(pose_input_order: str, frame_ids: Sequence[int],
                    num_sources: int) -> np.ndarray:
   """Static bool [n]: the sources whose pose is predicted target-first and then inverted."""
   if pose_input_order == 'reference':
@@ -212,7 +212,7 @@ def _later_sources(pose_input_order: str, frame_ids: Sequence[int],
   return np.asarray(frame_ids[1:]) > 0
 
 
-def _pose_pairs(num_sources: int, batch_size: int,
+def pose_pairs(num_sources: int, batch_size: int,
                 later: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
   """Static (view 1, view 2) indices into the batch's frames merged frame-major
   ([F, B] -> F·B, target first), source-major over the pairs: (f, 0), or (0, f) for the
@@ -230,7 +230,7 @@ def _network_poses(model: EndoFASt3r, variables: dict, frames_aug: jnp.ndarray,
   all sources in one call that encodes each of the B·F frames once."""
   batch_size, num_frames = frames_aug.shape[:2]
   n = num_frames - 1
-  first, second = _pose_pairs(n, batch_size, later)
+  first, second = pose_pairs(n, batch_size, later)
   poses = model.apply(variables, _merge(jnp.moveaxis(frames_aug, 1, 0)), first, second,
                       train=True, method=EndoFASt3r.relative_poses, rngs={'dropout': rng})
   poses = poses.reshape(n, batch_size, 4, 4)
@@ -415,7 +415,7 @@ def main_phase_loss(params: Params, batch_stats: Params, batch: dict, rng: jax.A
     poses = _ground_truth_poses(batch, n, options.ground_truth_translation_scale)
   else:
     poses = _network_poses(model, variables, frames_aug, pose_rng,
-                           _later_sources(options.pose_input_order, frame_ids, n))
+                           later_sources(options.pose_input_order, frame_ids, n))
   flow_outputs, new_stats = _flow_outputs(model, params, batch_stats, frames, frames_aug,
                                           train_flow=False, train_appearance=True,
                                           align_corners=options.flow_align_corners)

@@ -89,16 +89,18 @@ class Task:
 def _calibration_pairs(batches: list[dict[str, np.ndarray]], frame_ids: tuple[int, ...],
                        pose_input_order: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
   """(view 1, view 2 [P, H, W, 3], K [P, 3, 3]) of every (source, target) pair of ``batches``,
-  in the order the objective feeds the pose network (``loss.pose_input_order``)."""
+  the pairs and the order in which the objective feeds them to the pose network."""
+  from endofast3r_jax import objective  # pylint: disable=g-import-not-at-top
   first, second, K = [], [], []
   for batch in batches:
-    target = batch['frames'][:, 0]
-    for j, frame_id in enumerate(frame_ids[1:], start=1):
-      source = batch['frames'][:, j]
-      later = pose_input_order == 'temporal' and frame_id > 0
-      first.append(target if later else source)
-      second.append(source if later else target)
-      K.append(batch['K'])
+    frames = batch['frames']
+    batch_size, sources = frames.shape[0], frames.shape[1] - 1
+    view1, view2 = objective.pose_pairs(
+        sources, batch_size, objective.later_sources(pose_input_order, frame_ids, sources))
+    merged = np.swapaxes(frames, 0, 1).reshape((-1,) + frames.shape[2:])  # frame-major
+    first.append(merged[view1])
+    second.append(merged[view2])
+    K.append(np.tile(batch['K'], (sources, 1, 1)))
   return np.concatenate(first), np.concatenate(second), np.concatenate(K)
 
 

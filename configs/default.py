@@ -59,6 +59,7 @@ def get_config() -> ml_collections.ConfigDict:
   c.data.prefetch = 2  # batches queued ahead of the accelerator
   c.data.augment = ml_collections.ConfigDict({
       'flip_prob': 0.5,
+      'vflip_prob': 0.0,  # vertical flips, as the horizontal ones; none in the reference
       'jitter_prob': 0.5,
       'brightness': (0.8, 1.2),
       'contrast': (0.8, 1.2),

@@ -38,6 +38,10 @@ def get_config():
   # The val and test sequences, which are also the pose-test trajectories, are 450 frames long
   # (SCARED's: 410 and 833); over 150, one trajectory's lead or lag says little (docs/data.md).
   config.data.synthetic.held_out_frames = 450
+  # Vertical flips as well as the reference's horizontal ones: without them the adapted pose
+  # drifts to a systematic downward offset of its translation directions (docs/training.md,
+  # "The adapted pose's vertical offset").
+  config.data.augment.vflip_prob = 0.5
   config.model.allow_random_init = True  # the flow nets only
   config.model.depth.checkpoint = str(FOUNDATION / 'depth_anything_v2_mini.safetensors')
   config.model.pose.checkpoint = str(FOUNDATION / 'reloc3r_mini.safetensors')

@@ -10,7 +10,7 @@ from endofast3r_jax.data import augment
 
 
 def aug_cfg(**overrides):
-  cfg = dict(flip_prob=0.5, jitter_prob=0.5, brightness=(0.8, 1.2), contrast=(0.8, 1.2),
+  cfg = dict(flip_prob=0.5, vflip_prob=0.0, jitter_prob=0.5, brightness=(0.8, 1.2), contrast=(0.8, 1.2),
              saturation=(0.8, 1.2), hue=(-0.1, 0.1))
   cfg.update(overrides)
   return ml_collections.ConfigDict(cfg)
@@ -70,6 +70,42 @@ def test_flip_all_frames_jitter_only_aug_and_per_frame(rng):
   none = augment.augment_sample(sample, rng, aug_cfg(flip_prob=0.0, jitter_prob=0.0))
   np.testing.assert_array_equal(none['frames'], frames)
   np.testing.assert_array_equal(none['frames_aug'], frames)
+
+
+@pytest.mark.parametrize('flip', ['flip_prob', 'vflip_prob'])
+def test_a_flipped_sample_warps_as_the_flipped_warp(rng, flip):
+  """Flipping the frames, the GT depth and the GT pose together is the same scene seen through
+  a mirrored camera: warping the flipped source by the flipped depth and pose gives the flipped
+  warp (K's principal point at the pixel grid's centre, where mirroring fixes it)."""
+  from endofast3r_jax import geometry  # pylint: disable=g-import-not-at-top
+  height, width = 12, 16
+  frames = rng.uniform(size=(2, height, width, 3)).astype(np.float32)
+  depth = rng.uniform(2.0, 4.0, size=(2, height, width)).astype(np.float32)
+  pose = np.eye(4, dtype=np.float32)[None].repeat(2, 0)
+  pose[1] = geometry.pose_from_axis_angle(np.array([[0.02, -0.03, 0.01]], np.float32),
+                                          np.array([[0.1, 0.15, 0.2]], np.float32))[0]
+  K = np.array([[14.0, 0, (width - 1) / 2], [0, 13.0, (height - 1) / 2], [0, 0, 1]], np.float32)
+  sample = {'frames': frames, 'depth_gt': depth, 'pose_gt': pose}
+  other = 'vflip_prob' if flip == 'flip_prob' else 'flip_prob'
+  out = augment.augment_sample(sample, rng, aug_cfg(**{flip: 1.0, other: 0.0, 'jitter_prob': 0.0}))
+  axis = 2 if flip == 'flip_prob' else 1
+  np.testing.assert_array_equal(out['frames'], np.flip(frames, axis))
+  np.testing.assert_array_equal(out['depth_gt'], np.flip(depth, axis))
+
+  def warp(frames, depth, pose):
+    return np.asarray(geometry.warp_by_depth(frames[1:], depth[:1], K[None],
+                                             np.linalg.inv(K)[None], pose[1:]))
+  np.testing.assert_allclose(warp(out['frames'], out['depth_gt'], out['pose_gt']),
+                             np.flip(warp(frames, depth, pose), axis), atol=1e-5)
+
+
+def test_no_vertical_flip_draw_without_vertical_flips():
+  """vflip_prob = 0 (the reference) draws what the reference draws: flip, jitter, nothing more."""
+  frames = np.zeros((2, 4, 4, 3), np.float32)
+  rng, expected = np.random.default_rng(5), np.random.default_rng(5)
+  augment.augment_sample({'frames': frames}, rng, aug_cfg(jitter_prob=0.0))
+  expected.uniform(), expected.uniform()
+  assert rng.uniform() == expected.uniform()
 
 
 def test_deterministic_given_seed_and_probabilities(rng):

@@ -4,6 +4,10 @@
   the raw frames the losses use as well as the augmented ones; K is unchanged (the reference
   keeps cx = W/2). Ground truth, when present, is flipped with them: depth maps mirror and
   poses are conjugated by the mirror diag(-1, 1, 1).
+- Vertical flip with probability ``vflip_prob`` (0 in the reference, which has none), the same
+  way: rows reversed, K unchanged (cy = H/2), poses conjugated by diag(1, -1, 1). Its draw
+  comes after the other two and only when ``vflip_prob > 0``, so the reference's stream of
+  draws is unchanged.
 - Colour jitter with probability ``jitter_prob`` (one draw per sample), then, for each frame
   independently, ``torchvision.transforms.ColorJitter`` semantics: a random order of the four
   operations and fresh factors brightness/contrast/saturation ~ U(range) and hue ~ U(range).
@@ -24,6 +28,7 @@ import numpy as np
 # ITU-R 601-2 luma, torchvision's rgb_to_grayscale.
 GREY_WEIGHTS = np.array([0.2989, 0.587, 0.114], np.float32)
 MIRROR = np.diag([-1.0, 1.0, 1.0, 1.0]).astype(np.float32)
+VERTICAL_MIRROR = np.diag([1.0, -1.0, 1.0, 1.0]).astype(np.float32)
 
 
 def grayscale(image: np.ndarray) -> np.ndarray:
@@ -91,29 +96,38 @@ def color_jitter(image: np.ndarray, rng: np.random.Generator, brightness: tuple[
   return image
 
 
-def flip_pose(pose: np.ndarray) -> np.ndarray:
-  """The relative pose [..., 4, 4] seen through horizontally mirrored cameras: M·T·M."""
-  return (MIRROR @ pose @ MIRROR).astype(np.float32)
+def flip_pose(pose: np.ndarray, mirror: np.ndarray = MIRROR) -> np.ndarray:
+  """The relative pose [..., 4, 4] seen through mirrored cameras: M·T·M (horizontally by
+  default, vertically with ``VERTICAL_MIRROR``)."""
+  return (mirror @ pose @ mirror).astype(np.float32)
 
 
 def augment_sample(sample: dict[str, np.ndarray], rng: np.random.Generator,
                    aug_cfg) -> dict[str, np.ndarray]:
   """Returns a new sample dict with ``frames`` (maybe flipped) and ``frames_aug`` (maybe jittered).
 
-  ``sample['frames']`` is [F, H, W, 3]. The draw order (flip, jitter, then per-frame jitter
-  parameters) is fixed, so the result is a function of the generator's state.
+  ``sample['frames']`` is [F, H, W, 3]. The draw order (flip, jitter, vertical flip when
+  ``vflip_prob > 0``, then per-frame jitter parameters) is fixed, so the result is a function
+  of the generator's state.
   """
   frames = sample['frames']
   chex.assert_rank(frames, 4)
   out = dict(sample)
   do_flip = rng.uniform() < aug_cfg.flip_prob
   do_jitter = rng.uniform() < aug_cfg.jitter_prob
+  do_vflip = aug_cfg.vflip_prob > 0 and rng.uniform() < aug_cfg.vflip_prob
   if do_flip:
     frames = np.ascontiguousarray(frames[:, :, ::-1])
     if 'depth_gt' in out:
       out['depth_gt'] = np.ascontiguousarray(out['depth_gt'][..., ::-1])
     if 'pose_gt' in out:
       out['pose_gt'] = flip_pose(out['pose_gt'])
+  if do_vflip:
+    frames = np.ascontiguousarray(frames[:, ::-1])
+    if 'depth_gt' in out:
+      out['depth_gt'] = np.ascontiguousarray(out['depth_gt'][..., ::-1, :])
+    if 'pose_gt' in out:
+      out['pose_gt'] = flip_pose(out['pose_gt'], VERTICAL_MIRROR)
   out['frames'] = frames
   if do_jitter:
     out['frames_aug'] = np.stack([

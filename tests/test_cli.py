@@ -248,3 +248,31 @@ def test_eval_and_train_name_a_missing_released_file(tmp_path):
   config.data.root, config.init_from = str(tmp_path / 'no_data'), str(tmp_path)
   problems = preflight.train_problems(config)
   assert f'init_from: {missing}' in '\n'.join(problems)
+
+
+def test_pose_offset_finds_a_constant_direction_offset(tmp_path):
+  """tools/pose_offset.py: a prediction whose unit translations are the GT's plus one constant
+  offset (lengths and rotations right) has that offset, and without it the GT's ATE of 0; with
+  the GT's lengths it is unchanged; the figures printed are the function's."""
+  sys.path.insert(0, str(REPO / 'tools'))
+  import pose_offset  # pylint: disable=g-import-not-at-top
+  rng = np.random.default_rng(0)
+  gt = np.tile(np.eye(4), (40, 1, 1))
+  gt[:, :3, 3] = rng.normal([0.0, 0.0, 1.0], 0.3, size=(40, 3)) * rng.uniform(0.5, 1.0, (40, 1))
+  length = np.linalg.norm(gt[:, :3, 3], axis=-1, keepdims=True)
+  unit = gt[:, :3, 3] / length
+  shifted = unit + np.array([0.0, 0.1, 0.0])
+  pred = gt.copy()
+  pred[:, :3, 3] = shifted / np.linalg.norm(shifted, axis=-1, keepdims=True) * length
+  report = pose_offset.offset_report(pred, gt)
+  direction = pred[:, :3, 3] / length
+  np.testing.assert_allclose(report['offset'], direction.mean(0) - unit.mean(0), atol=1e-12)
+  assert report['offset'][1] > 0.05 and report['ate'] > 1e-3
+  assert report['ate_gt_length'] == pytest.approx(report['ate'], abs=1e-12)
+  assert report['ate_without_offset'] < 0.2 * report['ate']
+  assert report['direction_deg_median'] > 1.0
+  np.savez(tmp_path / 'gt.npz', data=gt)
+  np.savez(tmp_path / 'pred.npz', data=pred)
+  out = _run('tools/pose_offset.py', '--gt', str(tmp_path / 'gt.npz'), str(tmp_path / 'pred.npz'))
+  assert out.returncode == 0, out.stderr[-2000:]
+  assert f'ate {report["ate"]:.4f} ' in out.stdout

@@ -223,6 +223,10 @@ def test_lighting_and_field_of_view_vary_by_domain(tmp_path):
     assert m['domain'] == domain and m['version'] == synthetic.VERSION
     powers = [s['light_power'] for s in m['scenes']]
     assert abs(powers[0] - powers[1]) > 0.01 * max(powers)
+    offsets = np.array([s['light_offset'] for s in m['scenes']])
+    assert offsets.shape == (2, 3) and not np.any(offsets[:, 2])
+    assert np.all(np.linalg.norm(offsets, axis=1) <= synthetic.DOMAINS[domain].light_offset)
+    assert not np.allclose(offsets[0], offsets[1])
     for index, scene in enumerate(m['scenes'], start=1):
       k = np.load(synthetic.intrinsics_path(tmp_path / domain, synthetic.sequence_folder(index)))
       np.testing.assert_allclose(k[[0, 1], [0, 1]],

@@ -642,7 +642,8 @@ def _render_sequence(out: str, index: int, frames: int, seed: int, height: int, 
   np.save(intrinsics_path(out, folder), k_normalised)
   return {'radius': tube.radius, 'fold_amp': tube.fold_amp, 'texture': texture,
           'focal_scale': float(k_normalised[0, 0] / scared.NORMALISED_K[0, 0]),
-          'light_power': lighting.power, 'ambient': lighting.ambient}
+          'light_power': lighting.power, 'ambient': lighting.ambient,
+          'light_offset': list(lighting.offset)}
 
 
 def relative_poses(cam_to_world: np.ndarray) -> np.ndarray:

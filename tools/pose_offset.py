@@ -29,7 +29,9 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+from endofast3r_jax import foundation  # pylint: disable=wrong-import-position
 from endofast3r_jax.evaluation import pose_metrics  # pylint: disable=wrong-import-position
+from endofast3r_jax.evaluation import protocols  # pylint: disable=wrong-import-position
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -50,7 +52,6 @@ def offset_report(pred: np.ndarray, gt: np.ndarray) -> dict[str, float | np.ndar
   offset = direction.mean(0) - gt_direction.mean(0)
   gt_rotation = pred.copy()
   gt_rotation[:, :3, :3] = gt[:, :3, :3]
-  cosine = np.clip(np.sum(direction * gt_direction, -1), -1.0, 1.0)
   return {
       'ate': ate(pred),
       'ate_gt_length': ate(_with_translations(
@@ -58,13 +59,8 @@ def offset_report(pred: np.ndarray, gt: np.ndarray) -> dict[str, float | np.ndar
       'ate_gt_rotation': ate(gt_rotation),
       'offset': offset,
       'ate_without_offset': ate(_with_translations(pred, _unit(direction - offset) * length)),
-      'direction_deg_median': float(np.degrees(np.median(np.arccos(cosine)))),
+      'direction_deg_median': float(np.median(foundation.translation_error_deg(pred, gt))),
   }
-
-
-def _load(path: str) -> np.ndarray:
-  with np.load(path) as data:
-    return np.asarray(data['data'] if 'data' in data else data[data.files[0]], np.float64)
 
 
 def main() -> None:
@@ -72,9 +68,9 @@ def main() -> None:
   parser.add_argument('--gt', required=True, help='GT relative poses (npz, [N, 4, 4])')
   parser.add_argument('pred', nargs='+', help="eval.py's *_pred_poses.npz files")
   args = parser.parse_args()
-  gt = _load(args.gt)
+  gt = protocols.load_relative_poses(args.gt).astype(np.float64)
   for path in args.pred:
-    pred = _load(path)
+    pred = protocols.load_relative_poses(path).astype(np.float64)
     if pred.shape != gt.shape:
       raise SystemExit(f'{path}: {pred.shape[0]} poses, but {args.gt} has {gt.shape[0]}')
     r = offset_report(pred, gt)

@@ -31,6 +31,7 @@ from absl import flags
 import jax
 import numpy as np
 from ml_collections import config_flags
+from scipy.spatial.transform import Rotation
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -48,14 +49,6 @@ flags.DEFINE_float('length', 1.0, 'Multiplies the scaled GT translation.')
 FLAGS = flags.FLAGS
 
 AXES = {'x (up / down)': 0, 'y (left / right)': 1}
-
-
-def tilt(axis: int, degrees: float) -> np.ndarray:
-  """The rotation by ``degrees`` about camera axis ``axis`` (0: x, 1: y)."""
-  c, s = np.cos(np.radians(degrees)), np.sin(np.radians(degrees))
-  if axis == 0:
-    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]], np.float32)
-  return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]], np.float32)
 
 
 def validation_ratio(workdir: str, step: int) -> float:
@@ -86,7 +79,8 @@ def main(_) -> None:
     for batch in batches:
       for i, degrees in enumerate(tilts):
         poses = np.array(batch['pose_gt'])
-        poses[..., :3, 3] = poses[..., :3, 3] @ tilt(axis, degrees).T
+        tilt = Rotation.from_rotvec(np.radians(degrees) * np.eye(3)[axis]).as_matrix()
+        poses[..., :3, 3] = poses[..., :3, 3] @ tilt.T
         loss, _ = loss_fn(variables['params'], variables['batch_stats'],
                           {**batch, 'pose_gt': poses}, jax.random.PRNGKey(0))
         totals[i] += float(loss)

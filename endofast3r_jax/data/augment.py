@@ -102,6 +102,17 @@ def flip_pose(pose: np.ndarray, mirror: np.ndarray = MIRROR) -> np.ndarray:
   return (mirror @ pose @ mirror).astype(np.float32)
 
 
+def _mirror(frames: np.ndarray, out: dict[str, np.ndarray], image_axis: str) -> np.ndarray:
+  """``frames`` [F, H, W, 3] mirrored along ``image_axis`` ('rows' or 'columns'); the GT depth
+  [..., H, W] and poses of ``out``, when present, mirrored with them in place."""
+  axis = {'rows': 0, 'columns': 1}[image_axis]
+  if 'depth_gt' in out:
+    out['depth_gt'] = np.ascontiguousarray(np.flip(out['depth_gt'], axis - 2))
+  if 'pose_gt' in out:
+    out['pose_gt'] = flip_pose(out['pose_gt'], (VERTICAL_MIRROR, MIRROR)[axis])
+  return np.ascontiguousarray(np.flip(frames, axis - 3))
+
+
 def augment_sample(sample: dict[str, np.ndarray], rng: np.random.Generator,
                    aug_cfg) -> dict[str, np.ndarray]:
   """Returns a new sample dict with ``frames`` (maybe flipped) and ``frames_aug`` (maybe jittered).
@@ -117,17 +128,9 @@ def augment_sample(sample: dict[str, np.ndarray], rng: np.random.Generator,
   do_jitter = rng.uniform() < aug_cfg.jitter_prob
   do_vflip = aug_cfg.vflip_prob > 0 and rng.uniform() < aug_cfg.vflip_prob
   if do_flip:
-    frames = np.ascontiguousarray(frames[:, :, ::-1])
-    if 'depth_gt' in out:
-      out['depth_gt'] = np.ascontiguousarray(out['depth_gt'][..., ::-1])
-    if 'pose_gt' in out:
-      out['pose_gt'] = flip_pose(out['pose_gt'])
+    frames = _mirror(frames, out, 'columns')
   if do_vflip:
-    frames = np.ascontiguousarray(frames[:, ::-1])
-    if 'depth_gt' in out:
-      out['depth_gt'] = np.ascontiguousarray(out['depth_gt'][..., ::-1, :])
-    if 'pose_gt' in out:
-      out['pose_gt'] = flip_pose(out['pose_gt'], VERTICAL_MIRROR)
+    frames = _mirror(frames, out, 'rows')
   out['frames'] = frames
   if do_jitter:
     out['frames_aug'] = np.stack([

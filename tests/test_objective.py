@@ -387,22 +387,27 @@ def domora_model() -> tuple[EndoFASt3r, dict]:
   return model, _init(model, 96, 128)
 
 
-@pytest.mark.parametrize('order', ['reference', 'temporal'])
-def test_frames_encoded_once_give_the_pair_api_step(rng, monkeypatch, order, domora_model):
+def _perturbed_pose(rng, params: dict) -> dict:
+  """The DoMoRA Reloc3rX's parameters with every leaf moved off its init (random adapters)."""
+  params = dict(params)
+  params['pose'] = jax.tree_util.tree_map(
+      lambda x: x + jnp.asarray(rng.normal(size=x.shape) * 0.05, x.dtype), params['pose'])
+  return params
+
+
+def test_frames_encoded_once_give_the_pair_api_step(rng, monkeypatch, domora_model):
   """A DoMoRA Reloc3rX (random adapters) with each of the B·F frames encoded once and view 1's
   last decoder layer skipped: the main phase's losses, metrics, outputs and gradients are those
-  of the pair API.
+  of the pair API (the reference pose order; the temporal order's poses: the next test).
 
   Both programs compile with XLA:CPU's fusion emitters, jaxlib's default and the entry points'
   (tests/conftest.py's quick-compile emitters round the two batchings differently: 1.2e-6)."""
   h, w, b = 96, 128, 2
   config = default.get_config()
   config.data.height, config.data.width = h, w
-  config.loss.pose_input_order = order
+  assert config.loss.pose_input_order == 'reference'
   model, variables = domora_model
-  params = dict(variables['params'])
-  params['pose'] = jax.tree_util.tree_map(
-      lambda x: x + jnp.asarray(rng.normal(size=x.shape) * 0.05, x.dtype), params['pose'])
+  params = _perturbed_pose(rng, variables['params'])
   batch = _batch(rng, b, h, w)
 
   def step():
@@ -423,6 +428,36 @@ def test_frames_encoded_once_give_the_pair_api_step(rng, monkeypatch, order, dom
   assert max(_relative_errors(aux['outputs'], aux_pairs['outputs'])) <= 1e-6
   assert max(_relative_errors(grads['pose'], grads_pairs['pose'])) <= 1e-6
   assert max(_relative_errors(grads, grads_pairs)) <= 1e-6
+
+
+def test_frames_encoded_once_give_the_pair_api_poses_in_temporal_order(rng, domora_model):
+  """The temporal order changes only the main phase's poses (the later source is posed
+  target-first and inverted): ``_network_poses`` gives the pair API's poses and, for a random
+  cotangent, its parameter and frame gradients (1e-6 relative), with the fusion emitters."""
+  h, w, b = 96, 128, 2
+  model, variables = domora_model
+  variables = dict(variables, params=_perturbed_pose(rng, variables['params']))
+  frames = jnp.asarray(rng.random((b, 3, h, w, 3), dtype=np.float32))
+  later = objective.later_sources('temporal', (0, -1, 1), 2)
+  assert later.tolist() == [False, True]
+  cotangent = jnp.asarray(rng.normal(size=(2, b, 4, 4)), jnp.float32)
+
+  def vjp(network_poses):
+    def fn(params, frames):
+      return network_poses(model, dict(variables, params=params), frames,
+                           jax.random.PRNGKey(3), later)
+    def value_and_vjp(params, frames):
+      poses, pullback = jax.vjp(fn, params, frames)
+      return poses, pullback(cotangent)
+    return jax.jit(value_and_vjp).lower(variables['params'], frames).compile(
+        compiler_options=DEFAULT_EMITTERS)(variables['params'], frames)
+
+  poses, (grads, frame_grads) = vjp(objective._network_poses)
+  poses_pairs, (grads_pairs, frame_grads_pairs) = vjp(_pair_api_network_poses)
+  assert np.abs(np.asarray(poses) - np.eye(4)).max() > 1e-3
+  assert max(_relative_errors(poses, poses_pairs)) <= 1e-6
+  assert max(_relative_errors(grads['pose'], grads_pairs['pose'])) <= 1e-6
+  assert max(_relative_errors(frame_grads, frame_grads_pairs)) <= 1e-6
 
 
 # ------------------------------------------------------------------------------------ reference

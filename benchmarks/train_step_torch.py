@@ -58,7 +58,7 @@ from torch import nn  # noqa: E402
 from torch.nn import functional as F  # noqa: E402
 from torch.utils import checkpoint as torch_checkpoint  # noqa: E402
 
-from endofast3r_jax import objective  # noqa: E402
+from endofast3r_jax import objective, xla_cpu  # noqa: E402
 from endofast3r_jax.models import depth_anything, dinov2, reloc3r  # noqa: E402
 from endofast3r_jax.models.resnet import ENCODER_CHANNELS  # noqa: E402
 from endofast3r_jax.training import loop  # noqa: E402
@@ -414,6 +414,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
       'remat': args.remat, 'gradient_fence': args.fence, 'steps_timed': args.steps,
       'jax': jax.__version__, 'torch': torch.__version__, 'cpu_count': os.cpu_count(),
       'torch_threads': torch.get_num_threads(), 'xla_flags': os.environ.get('XLA_FLAGS', ''),
+      'malloc': xla_cpu.malloc_library(),
       **jax_figures, 'jax_step_s': round(jax_s, 3),
       'torch_step_s': round(torch_s, 3), 'torch_over_jax': round(torch_s / jax_s, 3),
       'jax_first_loss': jax_loss, 'torch_first_loss': torch_loss,

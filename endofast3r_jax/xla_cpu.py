@@ -1,4 +1,4 @@
-"""The XLA:CPU setting the entry points start with: convolutions through Eigen, not YNNPACK.
+"""The CPU settings of the entry points: convolutions through Eigen, and the malloc in use.
 
 jaxlib 0.10 hands both dots and convolutions to YNNPACK by default. YNNPACK's dots are the
 fastest this jaxlib has, but its convolutions are several times slower than Eigen's on the
@@ -10,12 +10,18 @@ with YNNPACK. GPU and TPU ignore the flag.
 A user's own ``XLA_FLAGS`` that sets ``--xla_cpu_experimental_ynn_fusion_type`` wins; for
 jaxlib's default, pass
 ``XLA_FLAGS=--xla_cpu_experimental_ynn_fusion_type=individual_dot,individual_convolution``.
+
+XLA:CPU allocates its temporaries at every execution and frees them after; glibc's malloc
+hands large blocks back to the kernel, which faults them in again at the next use. A caching
+malloc preloaded into the process (``LD_PRELOAD``) keeps them: :func:`malloc_library` names
+the one in use, which ``train.py`` logs on CPU (docs/training.md, "The malloc on CPU").
 """
 
 from __future__ import annotations
 
 from collections.abc import MutableMapping
 import os
+import re
 
 FUSION_TYPE_FLAG = 'xla_cpu_experimental_ynn_fusion_type'
 CONVOLUTIONS_THROUGH_EIGEN = f'--{FUSION_TYPE_FLAG}=-individual_convolution'
@@ -39,3 +45,21 @@ def apply_defaults(environ: MutableMapping[str, str] = os.environ) -> str:
   """:func:`add_flag` of :data:`CONVOLUTIONS_THROUGH_EIGEN`, unless ``XLA_FLAGS`` sets the
   YNNPACK fusions itself."""
   return add_flag(CONVOLUTIONS_THROUGH_EIGEN, environ)
+
+
+CACHING_MALLOCS = ('tcmalloc', 'jemalloc')
+
+
+def malloc_library(maps: str = '/proc/self/maps') -> str:
+  """``'tcmalloc'`` or ``'jemalloc'`` where the process maps that library (preloaded, as
+  ``LD_PRELOAD=libtcmalloc_minimal.so.4``), else ``'system'``; ``'unknown'`` without ``maps``
+  (not Linux)."""
+  try:
+    with open(maps) as f:
+      libraries = {line.rsplit('/', 1)[-1].strip() for line in f if '/' in line}
+  except OSError:
+    return 'unknown'
+  for name in CACHING_MALLOCS:
+    if any(re.match(rf'lib{name}(_minimal)?\.so', lib) for lib in libraries):
+      return name
+  return 'system'

@@ -154,3 +154,33 @@ def test_op_profile_sums_each_module_over_its_blocks():
   by_source = op_profile.profile(Net().apply, variables, [x], runs=2)
   assert by_source['Net/blocks_* :: dot_general'] > 0, dict(by_source)
   assert not [s for s in by_source if 'blocks_0' in s or s.endswith(':: while')], dict(by_source)
+
+
+def test_malloc_library_reads_the_preloaded_caching_malloc_from_the_process_maps(tmp_path):
+  from endofast3r_jax import xla_cpu  # pylint: disable=g-import-not-at-top
+  glibc = '7f1c0000-7f1c2000 r-xp 00000000 08:01 12 /usr/lib/x86_64-linux-gnu/libc.so.6\n'
+  maps = {
+      'system': glibc + '7f1d0000-7f1d1000 rw-p 00000000 00:00 0 [heap]\n',
+      'tcmalloc': glibc + '7f1e0000-7f1e4000 r-xp 0 08:01 13 '
+                          '/usr/lib/x86_64-linux-gnu/libtcmalloc_minimal.so.4.5.10\n',
+      'jemalloc': '7f1f0000-7f1f4000 r-xp 0 08:01 14 /opt/lib/libjemalloc.so.2\n' + glibc,
+  }
+  for expected, text in maps.items():
+    (tmp_path / expected).write_text(text)
+    assert xla_cpu.malloc_library(str(tmp_path / expected)) == expected
+  assert xla_cpu.malloc_library(str(tmp_path / 'absent')) == 'unknown'
+  # This process: the suite runs with the system malloc unless one is preloaded into it.
+  preloaded = os.environ.get('LD_PRELOAD', '')
+  mine = next((n for n in xla_cpu.CACHING_MALLOCS if n in preloaded), 'system')
+  assert xla_cpu.malloc_library() == mine
+
+
+def test_the_loop_names_the_malloc_and_a_caching_one_to_preload(caplog):
+  from endofast3r_jax.training import loop  # pylint: disable=g-import-not-at-top
+  with caplog.at_level('INFO', logger=loop.log.name):
+    loop._log_malloc('system')
+    loop._log_malloc('tcmalloc')
+  system, tcmalloc = (r.getMessage() for r in caplog.records)
+  assert system.startswith('malloc: system; on CPU a preloaded caching malloc')
+  assert 'LD_PRELOAD=libtcmalloc_minimal.so.4' in system
+  assert tcmalloc == 'malloc: tcmalloc'

@@ -134,6 +134,7 @@ def test_two_devices_match_one_device_and_restore_on_one(reference_run, tmp_path
               ' --xla_force_host_platform_device_count=2')
   proc = _run(workdir, env2, **NAN, **{'logging.tensorboard': False})
   assert 'data mesh: 2 devices' in proc.stderr
+  assert 'malloc: ' in proc.stderr  # on CPU, the malloc the run has (xla_cpu.malloc_library)
   one, two = _train_rows(reference_run), _train_rows(workdir)
   assert len(one) == len(two) == 6
   for r1, r2 in zip(one, two):

@@ -33,6 +33,7 @@ import ml_collections
 import numpy as np
 from tqdm.contrib import logging as tqdm_logging
 
+from endofast3r_jax import xla_cpu
 from endofast3r_jax.evaluation import depth_metrics
 from endofast3r_jax.training import checkpoint as ckpt_lib
 from endofast3r_jax.training import metrics_writer
@@ -356,6 +357,16 @@ def _compile_in_background(step: Callable, state_spec: PyTree,
   return future
 
 
+def _log_malloc(library: str) -> None:
+  """On CPU: which malloc the process runs with, and what a caching one gives."""
+  if library in xla_cpu.CACHING_MALLOCS:
+    log.info('malloc: %s', library)
+  else:
+    log.info('malloc: %s; on CPU a preloaded caching malloc makes the step faster, e.g. '
+             'LD_PRELOAD=libtcmalloc_minimal.so.4 (docs/training.md, "The malloc on CPU")',
+             library)
+
+
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
                        task: Task | None = None,
                        resume: bool | None = None) -> progress.RunSummary:
@@ -377,6 +388,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
   mesh.check_batch_size(config.optim.batch_size)  # hence by the processes too (equal devices each)
   log.info('data mesh: %d devices on %d process(es); global batch %d', mesh.num_devices,
            jax.process_count(), config.optim.batch_size)
+  if jax.default_backend() == 'cpu':
+    _log_malloc(xla_cpu.malloc_library())
 
   # ---------------------------------------------------------------- task and state
   task = task or endofast3r_task(config)

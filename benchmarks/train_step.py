@@ -10,8 +10,8 @@ persistent cache when ``JAX_COMPILATION_CACHE_DIR`` names a folder that holds it
 step time, the peak device memory (where the backend reports it; the host's peak RSS on CPU),
 XLA's buffer assignment (arguments, outputs, temporaries), the FLOPs of one step from XLA's
 cost analysis and the achieved FLOP/s against a float32 matmul peak measured in the same run,
-and the malloc in use (``LD_PRELOAD=libtcmalloc_minimal.so.4`` preloads a caching one: docs/training.md,
-"The malloc on CPU"). Slow on CPU: use
+and the malloc in use (``LD_PRELOAD=libtcmalloc_minimal.so.4`` preloads a caching one:
+docs/training.md, "The malloc on CPU"). Slow on CPU: use
 ``--steps 0`` (time the first step itself) or ``--compile-only`` (compile, FLOPs and buffer
 sizes where the step would not fit in memory). ``--lower-only`` traces the step on abstract
 inputs and prints XLA's cost analysis of the unoptimised program (no compile, no weights: about
@@ -183,7 +183,8 @@ def main() -> None:
 
   result = {
       'device': f'{jax.device_count()} x {jax.devices()[0].device_kind}',
-      'malloc': xla_cpu.malloc_library(), 'batch': args.batch, 'backbone_dtype': config.precision.backbone_dtype,
+      'malloc': xla_cpu.malloc_library(), 'batch': args.batch,
+      'backbone_dtype': config.precision.backbone_dtype,
       'remat': config.precision.remat, 'gradient_fence': config.precision.gradient_fence,
       'lower_s': round(lower_s, 1), 'compile_s': round(compile_s, 1),
       'xla_buffers_gib': buffer_sizes_gib(compiled), 'flops_per_step': flops,

@@ -75,11 +75,11 @@ def main(_) -> None:
                                         num_steps=FLAGS.batches))
   tilts = np.arange(-FLAGS.max_tilt, FLAGS.max_tilt + 1)
   for name, axis in AXES.items():
+    rotations = Rotation.from_rotvec(np.radians(tilts)[:, None] * np.eye(3)[axis]).as_matrix()
     totals = np.zeros(len(tilts))
     for batch in batches:
-      for i, degrees in enumerate(tilts):
+      for i, tilt in enumerate(rotations):
         poses = np.array(batch['pose_gt'])
-        tilt = Rotation.from_rotvec(np.radians(degrees) * np.eye(3)[axis]).as_matrix()
         poses[..., :3, 3] = poses[..., :3, 3] @ tilt.T
         loss, _ = loss_fn(variables['params'], variables['batch_stats'],
                           {**batch, 'pose_gt': poses}, jax.random.PRNGKey(0))

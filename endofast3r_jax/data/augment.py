@@ -105,12 +105,12 @@ def flip_pose(pose: np.ndarray, mirror: np.ndarray = MIRROR) -> np.ndarray:
 def _mirror(frames: np.ndarray, out: dict[str, np.ndarray], image_axis: str) -> np.ndarray:
   """``frames`` [F, H, W, 3] mirrored along ``image_axis`` ('rows' or 'columns'); the GT depth
   [..., H, W] and poses of ``out``, when present, mirrored with them in place."""
-  axis = {'rows': 0, 'columns': 1}[image_axis]
+  axis, mirror = {'rows': (-2, VERTICAL_MIRROR), 'columns': (-1, MIRROR)}[image_axis]
   if 'depth_gt' in out:
-    out['depth_gt'] = np.ascontiguousarray(np.flip(out['depth_gt'], axis - 2))
+    out['depth_gt'] = np.ascontiguousarray(np.flip(out['depth_gt'], axis))
   if 'pose_gt' in out:
-    out['pose_gt'] = flip_pose(out['pose_gt'], (VERTICAL_MIRROR, MIRROR)[axis])
-  return np.ascontiguousarray(np.flip(frames, axis - 3))
+    out['pose_gt'] = flip_pose(out['pose_gt'], mirror)
+  return np.ascontiguousarray(np.flip(frames, axis - 1))
 
 
 def augment_sample(sample: dict[str, np.ndarray], rng: np.random.Generator,

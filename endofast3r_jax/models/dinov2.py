@@ -30,6 +30,7 @@ from endofast3r_jax import resize
 from endofast3r_jax.adapters import AdaptedDense, AdapterSpec
 from endofast3r_jax.models.activations import exact_gelu
 from endofast3r_jax.models.attention import dot_product_attention
+from endofast3r_jax.models import remat
 
 POS_EMBED_INTERPOLATIONS = ('hf', 'original')
 _ORIGINAL_OFFSET = 0.1  # the Depth-Anything-V2 / DINOv2 `interpolate_offset`
@@ -186,13 +187,12 @@ class DinoV2(nn.Module):
     tokens = tokens + interpolate_pos_embed(pos_embed, grid_hw, (height, width),
                                             self.pos_embed_interpolation).astype(dtype)
 
-    block_cls = nn.remat(Block, static_argnums=(2,)) if self.remat else Block
     norm = nn.LayerNorm(epsilon=1e-6, dtype=self.dtype, name='norm')
     taken = {}
     for i in range(cfg.depth):
       spec = self.adapters[i] if self.adapters else None
-      tokens = block_cls(cfg.num_heads, cfg.mlp_ratio, spec, spec, self.dtype,
-                         name=f'blocks_{i}')(tokens, train)
+      block = Block(cfg.num_heads, cfg.mlp_ratio, spec, spec, self.dtype, name=f'blocks_{i}')
+      tokens = remat.call(block, tokens, rematerialise=self.remat, train=train)
       if i in cfg.out_indices:
         taken[i] = norm(tokens)[:, 1:].reshape(batch, *grid_hw, cfg.width)
     return tuple(taken[i] for i in cfg.out_indices)

@@ -32,7 +32,7 @@ from PIL import Image
 
 from endofast3r_jax import adapters, geometry
 from endofast3r_jax.adapters import AdapterSpec
-from endofast3r_jax.models import croco
+from endofast3r_jax.models import croco, remat
 from endofast3r_jax.resize import resize_bicubic
 
 HEADS = ('reloc3r', 'reloc3rx')
@@ -193,12 +193,12 @@ class Reloc3r(nn.Module):
       raise ValueError(f'Reloc3r: image size {height}x{width} is not a multiple of {p}')
     positions = croco.patch_positions(height // p, width // p)
     rope = croco.rope_tables(positions, self.enc_width // self.enc_heads, self.rope_base)
-    block = nn.remat(croco.EncoderBlock, static_argnums=(3,)) if self.remat else croco.EncoderBlock
     x = PatchEmbed(self.enc_width, p, self.dtype, name='patch_embed')(images)
     for i in range(self.enc_depth):
-      x = block(self.enc_heads, self.mlp_ratio,
-                self._adapter(self.enc_adapters, i, self.enc_depth, 'encoder'), self.dtype,
-                name=f'enc_blocks_{i}')(x, rope, train)
+      block = croco.EncoderBlock(self.enc_heads, self.mlp_ratio,
+                                 self._adapter(self.enc_adapters, i, self.enc_depth, 'encoder'),
+                                 self.dtype, name=f'enc_blocks_{i}')
+      x = remat.call(block, x, rematerialise=self.remat, rope=rope, train=train)
     x = nn.LayerNorm(epsilon=croco.LAYER_NORM_EPS, dtype=self.dtype, name='enc_norm')(x)
     return x, positions
 
@@ -210,20 +210,20 @@ class Reloc3r(nn.Module):
     ``view1_last=False`` skips view 1's update in the last layer, which only its own tokens
     would use (the head reads view 2): returns ``(None, dec2)``, dec2 unchanged.
     """
-    block = (nn.remat(croco.DecoderBlock, static_argnums=(5,)) if self.remat
-             else croco.DecoderBlock)
     batch = x1.shape[0]
     rope = croco.rope_tables(positions, self.dec_width // self.dec_heads, self.rope_base)
     # Both sides of a layer run as one batch: x = [x1; x2] attends to memory [x2; x1].
     x = jnp.concatenate([x1, x2], axis=0)
     for i in range(self.dec_depth):
-      layer = block(self.dec_heads, self.mlp_ratio,
-                    self._adapter(self.dec_adapters, i, self.dec_depth, 'decoder'),
-                    self.dtype, name=f'dec_blocks_{i}')
+      layer = croco.DecoderBlock(self.dec_heads, self.mlp_ratio,
+                                 self._adapter(self.dec_adapters, i, self.dec_depth, 'decoder'),
+                                 self.dtype, name=f'dec_blocks_{i}')
       if i == self.dec_depth - 1 and not view1_last:
-        x = layer(x[batch:], x[:batch], rope, rope, train)
+        queries, memory = x[batch:], x[:batch]
       else:
-        x = layer(x, jnp.concatenate([x[batch:], x[:batch]], axis=0), rope, rope, train)
+        queries, memory = x, jnp.concatenate([x[batch:], x[:batch]], axis=0)
+      x = remat.call(layer, queries, memory, rematerialise=self.remat, rope=rope,
+                     memory_rope=rope, train=train)
     x = nn.LayerNorm(epsilon=croco.LAYER_NORM_EPS, dtype=self.dtype, name='dec_norm')(x)
     return (x[:batch], x[batch:]) if view1_last else (None, x)
 

@@ -1,0 +1,148 @@
+"""models/remat.call: the plain block's values and gradients, the forward pass's dropout masks in
+the recomputation, a recomputation XLA keeps, and one that waits for the whole cotangent."""
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from endofast3r_jax import adapters as A
+from endofast3r_jax.models import croco, remat
+
+GRID, WIDTH, HEADS = (4, 4), 16, 2
+
+
+class _Encoder(nn.Module):
+  """Three CroCo encoder blocks with DoMoRA on their qkv, as Reloc3r applies them."""
+  rematerialise: bool
+  adapter: A.AdapterSpec
+
+  @nn.compact
+  def __call__(self, x: jnp.ndarray, train: bool) -> jnp.ndarray:
+    rope = croco.rope_tables(croco.patch_positions(*GRID), WIDTH // HEADS)
+    for i in range(3):
+      block = croco.EncoderBlock(HEADS, 2.0, self.adapter, name=f'blocks_{i}')
+      x = remat.call(block, x, rematerialise=self.rematerialise, rope=rope, train=train)
+    return x
+
+
+class _Mlps(nn.Module):
+  """Two token-wise MLPs: nothing mixes the tokens."""
+  rematerialise: bool
+
+  @nn.compact
+  def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
+    for i in range(2):
+      x = remat.call(croco.Mlp(4 * WIDTH, name=f'mlp_{i}'), x, rematerialise=self.rematerialise)
+    return x
+
+
+def _adapter(dropout: float) -> A.AdapterSpec:
+  return A.AdapterSpec('domora', 4, 8, mora_dropout=dropout, gradient_fence=True)
+
+
+def _tokens(seed: int = 0) -> jnp.ndarray:
+  return jax.random.normal(jax.random.PRNGKey(seed), (2, GRID[0] * GRID[1], WIDTH))
+
+
+def _trained(params, seed: int = 3):
+  """Nonzero adapter leaves, so that every adapter path carries a gradient."""
+  leaves, treedef = jax.tree.flatten(params)
+  keys = jax.random.split(jax.random.PRNGKey(seed), len(leaves))
+  return jax.tree.unflatten(treedef, [v + 0.05 * jax.random.normal(k, v.shape)
+                                      for v, k in zip(leaves, keys)])
+
+
+def test_same_parameters_values_and_gradients_as_the_plain_blocks():
+  x = _tokens()
+  plain, rematerialised = (_Encoder(flag, _adapter(0.0)) for flag in (False, True))
+  params = plain.init(jax.random.PRNGKey(1), x, True)['params']
+  shapes = jax.eval_shape(lambda k: rematerialised.init(k, x, True), jax.random.PRNGKey(1))['params']
+  assert jax.tree.structure(shapes) == jax.tree.structure(params)
+  params = _trained(params)
+  weights = jax.random.normal(jax.random.PRNGKey(2), x.shape)
+
+  def value_and_grads(model):
+    loss = lambda p, x: jnp.sum(weights * model.apply({'params': p}, x, True))
+    return jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))(params, x)
+
+  (v0, (gp0, gx0)), (v1, (gp1, gx1)) = value_and_grads(plain), value_and_grads(rematerialised)
+  np.testing.assert_allclose(v1, v0, rtol=1e-6)
+  # Float32 rounding of differently fused programs: within a few ulps of each array's largest.
+  close = lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=2e-6 * np.abs(b).max())
+  close(gx1, gx0)
+  for a, b in zip(jax.tree.leaves(gp1), jax.tree.leaves(gp0)):
+    close(a, b)
+
+
+def _exactly_differentiated(path) -> bool:
+  """Leaves whose gradient is the loss's derivative: DoRA's detached norm (the reference's
+  choice, docs/adapters.md) leaves the qkv kernel's and lora_a/lora_b's short of it."""
+  names = [p.key for p in path]
+  return not ({'lora_a', 'lora_b'} & set(names) or names[-2:] == ['qkv', 'kernel'])
+
+
+def test_the_recomputation_uses_the_forward_pass_dropout_masks():
+  """With MoRA dropout at 0.5, a gradient from masks other than the forward pass's would miss
+  the finite difference of the loss by far more than its O(eps^2) error."""
+  x = _tokens()
+  model = _Encoder(True, _adapter(0.5))
+  params = _trained(model.init(jax.random.PRNGKey(1), x, True)['params'])
+  weights = jax.random.normal(jax.random.PRNGKey(2), x.shape)
+  loss = jax.jit(lambda p, key: jnp.sum(
+      weights * model.apply({'params': p}, x, True, rngs={'dropout': key})))
+  key = jax.random.PRNGKey(7)
+  assert abs(float(loss(params, key)) - float(loss(params, jax.random.PRNGKey(8)))) > 1e-3
+
+  grads = jax.jit(jax.grad(loss))(params, key)
+  direction = jax.tree_util.tree_map_with_path(
+      lambda path, d: d if _exactly_differentiated(path) else jnp.zeros_like(d),
+      _trained(jax.tree.map(jnp.zeros_like, params), seed=4))
+  eps = 1e-2
+  shifted = lambda s: jax.tree.map(lambda p, d: p + s * eps * d, params, direction)
+  finite_difference = (float(loss(shifted(1.0), key)) - float(loss(shifted(-1.0), key))) / (2 * eps)
+  directional = sum(float(jnp.vdot(g, d)) for g, d in
+                    zip(jax.tree.leaves(grads), jax.tree.leaves(direction)))
+  np.testing.assert_allclose(directional, finite_difference, rtol=1e-3)
+
+
+def _input_cotangent(model: _Mlps, params, x: jnp.ndarray, cotangent: jnp.ndarray):
+  _, vjp = jax.vjp(lambda x: model.apply({'params': params}, x), x)
+  return jax.jit(vjp)(cotangent)[0]
+
+
+def test_the_recomputation_waits_for_the_whole_output_cotangent():
+  """A NaN in one token's output cotangent reaches every token's input cotangent only through
+  the 0 · Σ cotangent that the recomputation's inputs carry: the MLPs never mix tokens."""
+  x = _tokens()
+  params = _Mlps(False).init(jax.random.PRNGKey(1), x)['params']
+  cotangent = jnp.ones_like(x).at[0, 0, 0].set(jnp.nan)
+  plain = _input_cotangent(_Mlps(False), params, x, cotangent)
+  rematerialised = _input_cotangent(_Mlps(True), params, x, cotangent)
+  assert np.isnan(plain[0, 0]).all() and np.isfinite(plain[:, 1:]).all()
+  assert np.isnan(rematerialised).all()
+  finite = _input_cotangent(_Mlps(True), params, x, jnp.ones_like(x))
+  np.testing.assert_allclose(finite, _input_cotangent(_Mlps(False), params, x, jnp.ones_like(x)),
+                             rtol=1e-6)
+
+
+class _JaxRematMlps(nn.Module):
+  """_Mlps through flax's nn.remat (jax.checkpoint), the reference recomputation."""
+
+  @nn.compact
+  def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
+    for i in range(2):
+      x = nn.remat(croco.Mlp)(4 * WIDTH, name=f'mlp_{i}')(x)
+    return x
+
+
+def test_xla_keeps_the_recomputation():
+  """The compiled gradient recomputes at least what jax.checkpoint's does: XLA has merged
+  neither recomputation into the forward pass."""
+  x = _tokens()
+  params = _Mlps(False).init(jax.random.PRNGKey(1), x)['params']
+  flops = lambda model: float(jax.jit(jax.grad(
+      lambda p: jnp.sum(model.apply({'params': p}, x) ** 2))).lower(params).compile()
+                              .cost_analysis()['flops'])
+  plain, reference, ours = flops(_Mlps(False)), flops(_JaxRematMlps()), flops(_Mlps(True))
+  assert plain < reference <= ours, (plain, reference, ours)

@@ -5,6 +5,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from endofast3r_jax import adapters as A
 from endofast3r_jax.models import croco, remat
@@ -53,7 +54,16 @@ def _trained(params, seed: int = 3):
                                       for v, k in zip(leaves, keys)])
 
 
-def test_same_parameters_values_and_gradients_as_the_plain_blocks():
+def _frozen_but_adapters(params):
+  """stop_gradient on every leaf outside the adapters, as training/step.py freezes them."""
+  return jax.tree_util.tree_map_with_path(
+      lambda path, p: p if 'adapter' in [q.key for q in path] else jax.lax.stop_gradient(p),
+      params)
+
+
+@pytest.mark.parametrize('freeze', (False, True))
+def test_same_parameters_values_and_gradients_as_the_plain_blocks(freeze):
+  """With ``freeze``, the backward differentiates the adapters alone (symbolic zeros)."""
   x = _tokens()
   plain, rematerialised = (_Encoder(flag, _adapter(0.0)) for flag in (False, True))
   params = plain.init(jax.random.PRNGKey(1), x, True)['params']
@@ -63,7 +73,8 @@ def test_same_parameters_values_and_gradients_as_the_plain_blocks():
   weights = jax.random.normal(jax.random.PRNGKey(2), x.shape)
 
   def value_and_grads(model):
-    loss = lambda p, x: jnp.sum(weights * model.apply({'params': p}, x, True))
+    frozen = _frozen_but_adapters if freeze else lambda p: p
+    loss = lambda p, x: jnp.sum(weights * model.apply({'params': frozen(p)}, x, True))
     return jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))(params, x)
 
   (v0, (gp0, gx0)), (v1, (gp1, gx1)) = value_and_grads(plain), value_and_grads(rematerialised)
@@ -73,6 +84,10 @@ def test_same_parameters_values_and_gradients_as_the_plain_blocks():
   close(gx1, gx0)
   for a, b in zip(jax.tree.leaves(gp1), jax.tree.leaves(gp0)):
     close(a, b)
+  adapter_leaves = len(jax.tree.leaves(jax.tree_util.tree_map_with_path(
+      lambda path, g: g if 'adapter' in [q.key for q in path] else None, gp1)))
+  nonzero = sum(bool(np.any(g != 0)) for g in jax.tree.leaves(gp1))
+  assert nonzero == (adapter_leaves if freeze else len(jax.tree.leaves(gp1)))
 
 
 def _exactly_differentiated(path) -> bool:

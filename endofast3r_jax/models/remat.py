@@ -2,23 +2,28 @@
 
 ``nn.remat`` keeps only a block's inputs and recomputes its activations in the backward pass,
 but nothing in the program ties a recomputation to the moment it is needed: its inputs exist
-from the forward pass on. XLA:CPU's memory scheduler is then free to run the recomputations of
-many blocks early and keep their activations alive together, and on the paper step it does
-(docs/training.md, "Cost of a step": 14.5 GiB of temporaries, a third of them recomputed
-``qkv`` projections of blocks whose backward had not started). :func:`call` makes the
-dependency explicit: its backward adds ``0 · Σ cotangent`` to the saved inputs before it
-recomputes, so block i's recomputation cannot start before block i+1's backward has produced
-block i's output cotangent. The same term keeps XLA from merging the recomputation with the
-forward pass (``0 · s`` is not folded, for NaN semantics).
+from the forward pass on. On the paper step XLA:CPU's scheduler ran the recomputed ``qkv``
+projections of many blocks early and kept them alive together, and XLA merged the
+recomputation's parameter-only values (activation-sized bias broadcasts, which YNNPACK's dot
+fusions take as full arrays) with the forward pass's and kept one per block from the forward
+pass to the backward (docs/training.md, "Cost of a step": 14.48 → 7.05 GiB of temporaries).
+
+:func:`call` makes the dependency explicit. Its backward recomputes the block from its saved
+inputs, parameters and dropout key each plus ``0 · Σ cotangent`` (not folded, for NaN
+semantics), so block i's recomputation cannot start before block i+1's backward has produced
+block i's output cotangent, and nothing in it equals a forward-pass value. It differentiates
+only the parameters and inputs that carry a gradient (symbolic zeros), as JAX would.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+from jax.custom_derivatives import CustomVJPPrimal, SymbolicZero
 import numpy as np
 
 DROPOUT = 'dropout'
@@ -27,6 +32,14 @@ DROPOUT = 'dropout'
 def _is_array_tree(value: Any) -> bool:
   leaves = jax.tree.leaves(value)
   return bool(leaves) and all(isinstance(leaf, (jax.Array, np.ndarray)) for leaf in leaves)
+
+
+def _is_primal(x: Any) -> bool:
+  return isinstance(x, CustomVJPPrimal)
+
+
+def _kept(values: Sequence[Any], keep: Sequence[bool]) -> list[Any]:
+  return [v for v, k in zip(values, keep) if k]
 
 
 def _tied(x: jax.Array, tie: jnp.ndarray) -> jax.Array:
@@ -45,7 +58,7 @@ def call(block: nn.Module, *inputs: jnp.ndarray, rematerialise: bool = True,
   are kept for the backward pass, which recomputes the block once its output's cotangent exists.
 
   ``inputs`` are the arrays gradients flow to (tokens, a decoder's memory); ``constants`` are
-  the rest (RoPE tables, ``train``), closed over. Dropout inside a rematerialised block draws
+  the rest (RoPE tables, ``train``), which get no gradient. Dropout inside a rematerialised block draws
   its masks from one ``'dropout'`` key taken here, the same in the forward pass and the
   recomputation (the masks differ from the plain block's, not their distribution).
   """
@@ -66,17 +79,38 @@ def call(block: nn.Module, *inputs: jnp.ndarray, rematerialise: bool = True,
     rngs = {} if rng is None else {DROPOUT: rng}
     return module.apply({'params': params}, *args, rngs=rngs, **arrays, **static)
 
-  def forward(params: Any, rng: jax.Array | None, arrays: dict[str, Any], *args: jnp.ndarray):
+  perturbed: dict[str, list[bool]] = {}  # which params and inputs carry a gradient, set by forward
+
+  def forward(params: Any, rng: Any, arrays: Any, *args: Any):
+    perturbed['params'] = [leaf.perturbed for leaf in jax.tree.leaves(params, is_leaf=_is_primal)]
+    perturbed['args'] = [arg.perturbed for arg in args]
+    params, rng, arrays, args = jax.tree.map(lambda leaf: leaf.value, (params, rng, arrays, args),
+                                             is_leaf=_is_primal)
     return pure(params, rng, arrays, *args), (params, rng, arrays, args)
 
   def backward(residuals, cotangent: jnp.ndarray):
     params, rng, arrays, args = residuals
+    none = lambda tree: jax.tree.map(lambda _: None, tree)
+    if isinstance(cotangent, SymbolicZero):
+      return (none(params), None, none(arrays), *none(args))
     tie = 0.0 * jnp.sum(cotangent, dtype=jnp.float32)
     params, rng, args = jax.tree.map(lambda a: _tied(a, tie), (params, rng, args))
-    _, vjp = jax.vjp(lambda p, *a: pure(p, rng, arrays, *a), params, *args)
-    param_cotangent, *input_cotangents = vjp(cotangent)
-    return (param_cotangent, None, jax.tree.map(jnp.zeros_like, arrays), *input_cotangents)
+    leaves, treedef = jax.tree.flatten(params)
+
+    def of_perturbed(trained: list[jnp.ndarray], inputs: list[jnp.ndarray]) -> jnp.ndarray:
+      trained, inputs = iter(trained), iter(inputs)
+      merged = [next(trained) if on else leaf for leaf, on in zip(leaves, perturbed['params'])]
+      full = [next(inputs) if on else arg for arg, on in zip(args, perturbed['args'])]
+      return pure(jax.tree.unflatten(treedef, merged), rng, arrays, *full)
+
+    _, vjp = jax.vjp(of_perturbed, _kept(leaves, perturbed['params']),
+                     _kept(args, perturbed['args']))
+    param_cotangents, input_cotangents = (iter(c) for c in vjp(cotangent))
+    param_cotangent = jax.tree.unflatten(treedef, [
+        next(param_cotangents) if on else None for on in perturbed['params']])
+    inputs_cotangent = [next(input_cotangents) if on else None for on in perturbed['args']]
+    return (param_cotangent, None, none(arrays), *inputs_cotangent)
 
   rematerialised = jax.custom_vjp(pure)
-  rematerialised.defvjp(forward, backward)
+  rematerialised.defvjp(forward, backward, symbolic_zeros=True)
   return rematerialised(params, rng, arrays, *inputs)

@@ -47,7 +47,7 @@ def _tokens(seed: int = 0) -> jnp.ndarray:
 
 
 def _trained(params, seed: int = 3):
-  """Nonzero adapter leaves, so that every adapter path carries a gradient."""
+  """Every leaf moved off its init (the adapters' zeros too): every path carries a gradient."""
   leaves, treedef = jax.tree.flatten(params)
   keys = jax.random.split(jax.random.PRNGKey(seed), len(leaves))
   return jax.tree.unflatten(treedef, [v + 0.05 * jax.random.normal(k, v.shape)

@@ -3,10 +3,11 @@
 ``nn.remat`` keeps only a block's inputs and recomputes its activations in the backward pass,
 but nothing in the program ties a recomputation to the moment it is needed: its inputs exist
 from the forward pass on. On the paper step XLA:CPU's scheduler ran the recomputed ``qkv``
-projections of many blocks early and kept them alive together, and XLA merged the
-recomputation's parameter-only values (activation-sized bias broadcasts, which YNNPACK's dot
-fusions take as full arrays) with the forward pass's and kept one per block from the forward
-pass to the backward (docs/training.md, "Cost of a step": 14.48 → 7.05 GiB of temporaries).
+projections of many blocks early and kept them alive together. Tying the inputs alone was not
+enough: XLA then merged the recomputation's parameter-only values (activation-sized bias
+broadcasts, which YNNPACK's dot fusions take as full arrays) with the forward pass's and kept
+one per block from the forward pass to the backward (docs/training.md, "Cost of a step":
+14.48 → 7.05 GiB of temporaries).
 
 :func:`call` makes the dependency explicit. Its backward recomputes the block from its saved
 inputs, parameters and dropout key each plus ``0 · Σ cotangent`` (not folded, for NaN

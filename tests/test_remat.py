@@ -67,7 +67,8 @@ def test_same_parameters_values_and_gradients_as_the_plain_blocks(freeze):
   x = _tokens()
   plain, rematerialised = (_Encoder(flag, _adapter(0.0)) for flag in (False, True))
   params = plain.init(jax.random.PRNGKey(1), x, True)['params']
-  shapes = jax.eval_shape(lambda k: rematerialised.init(k, x, True), jax.random.PRNGKey(1))['params']
+  shapes = jax.eval_shape(lambda k: rematerialised.init(k, x, True),
+                          jax.random.PRNGKey(1))['params']
   assert jax.tree.structure(shapes) == jax.tree.structure(params)
   params = _trained(params)
   weights = jax.random.normal(jax.random.PRNGKey(2), x.shape)

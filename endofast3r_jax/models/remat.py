@@ -43,8 +43,14 @@ def _kept(values: Sequence[Any], keep: Sequence[bool]) -> list[Any]:
   return [v for v, k in zip(values, keep) if k]
 
 
+def _filled(kept: Sequence[Any], others: Sequence[Any], keep: Sequence[bool]) -> list[Any]:
+  """The inverse of :func:`_kept`: ``kept`` where ``keep`` is set, ``others`` elsewhere."""
+  kept = iter(kept)
+  return [next(kept) if k else other for other, k in zip(others, keep)]
+
+
 def _tied(x: jax.Array, tie: jnp.ndarray) -> jax.Array:
-  """``x``, computed from ``tie`` = 0 · Σ cotangent (not finite only where the cotangent is not)."""
+  """``x``, computed from ``tie`` = 0 · Σ cotangent (not finite only if the cotangent is not)."""
   if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
     return jax.random.wrap_key_data(_tied(jax.random.key_data(x), tie),
                                     impl=jax.random.key_impl(x))
@@ -59,9 +65,9 @@ def call(block: nn.Module, *inputs: jnp.ndarray, rematerialise: bool = True,
   are kept for the backward pass, which recomputes the block once its output's cotangent exists.
 
   ``inputs`` are the arrays gradients flow to (tokens, a decoder's memory); ``constants`` are
-  the rest (RoPE tables, ``train``), which get no gradient. Dropout inside a rematerialised block draws
-  its masks from one ``'dropout'`` key taken here, the same in the forward pass and the
-  recomputation (the masks differ from the plain block's, not their distribution).
+  the rest (RoPE tables, ``train``), which get no gradient. Dropout inside a rematerialised
+  block draws its masks from one ``'dropout'`` key taken here, the same in the forward pass and
+  the recomputation (the masks differ from the plain block's, not their distribution).
   """
   parent = block.parent
   if not rematerialise or parent.is_initializing():
@@ -99,17 +105,16 @@ def call(block: nn.Module, *inputs: jnp.ndarray, rematerialise: bool = True,
     leaves, treedef = jax.tree.flatten(params)
 
     def of_perturbed(trained: list[jnp.ndarray], inputs: list[jnp.ndarray]) -> jnp.ndarray:
-      trained, inputs = iter(trained), iter(inputs)
-      merged = [next(trained) if on else leaf for leaf, on in zip(leaves, perturbed['params'])]
-      full = [next(inputs) if on else arg for arg, on in zip(args, perturbed['args'])]
-      return pure(jax.tree.unflatten(treedef, merged), rng, arrays, *full)
+      merged = _filled(trained, leaves, perturbed['params'])
+      return pure(jax.tree.unflatten(treedef, merged), rng, arrays,
+                  *_filled(inputs, args, perturbed['args']))
 
     _, vjp = jax.vjp(of_perturbed, _kept(leaves, perturbed['params']),
                      _kept(args, perturbed['args']))
-    param_cotangents, input_cotangents = (iter(c) for c in vjp(cotangent))
-    param_cotangent = jax.tree.unflatten(treedef, [
-        next(param_cotangents) if on else None for on in perturbed['params']])
-    inputs_cotangent = [next(input_cotangents) if on else None for on in perturbed['args']]
+    param_cotangents, input_cotangents = vjp(cotangent)
+    param_cotangent = jax.tree.unflatten(
+        treedef, _filled(param_cotangents, [None] * len(leaves), perturbed['params']))
+    inputs_cotangent = _filled(input_cotangents, [None] * len(args), perturbed['args'])
     return (param_cotangent, None, none(arrays), *inputs_cotangent)
 
   rematerialised = jax.custom_vjp(pure)

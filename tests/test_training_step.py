@@ -77,17 +77,19 @@ def test_two_phase_step_matches_torch_adam_with_clipping(rng):
     opt_flow.zero_grad()
     lf = torch.sum((tp['optical_flow']['w'] * x - y) ** 2)
     lf.backward()
-    torch.nn.utils.clip_grad_norm_([tp['optical_flow']['w']], 1.0)
+    flow_norm = torch.nn.utils.clip_grad_norm_([tp['optical_flow']['w']], 1.0)
     opt_flow.step()
     opt_main.zero_grad()
     d = tp['depth']
     lm = torch.sum((d['head']['w'] * d['backbone']['w'].detach() * x
                     + tp['optical_flow']['w'].detach() - y) ** 2)
     lm.backward()
-    torch.nn.utils.clip_grad_norm_([d['head']['w']], 1.0)
+    main_norm = torch.nn.utils.clip_grad_norm_([d['head']['w']], 1.0)
     opt_main.step()
     np.testing.assert_allclose(metrics['flow/loss'], lf.item(), rtol=1e-5)
     np.testing.assert_allclose(metrics['main/loss'], lm.item(), rtol=1e-5)
+    np.testing.assert_allclose(metrics['flow/grad_norm'], flow_norm.item(), rtol=1e-5)
+    np.testing.assert_allclose(metrics['main/grad_norm'], main_norm.item(), rtol=1e-5)
     assert float(metrics['main/seen_count']) == step + 1
     if step % 2 == 1:  # StepLR: one epoch = 2 steps
       for s in scheds:
@@ -99,6 +101,25 @@ def test_two_phase_step_matches_torch_adam_with_clipping(rng):
     np.testing.assert_allclose(got, want.detach().numpy(), rtol=2e-5, atol=1e-6)
   np.testing.assert_array_equal(state.params['depth']['backbone']['w'], backbone0)
   assert int(state.step) == 5 and int(state.total_skips) == 0
+
+
+def test_clip_over_many_leaves_matches_torch_clip_grad_norm(rng):
+  """One norm over the flat concatenation of every leaf (optim.flat), clipped or not."""
+  grads = {'a': rng.normal(size=(3, 5)), 'b': {'c': rng.normal(size=(7,)),
+                                               'd': rng.normal(size=(2, 2, 3))}}
+  grads = jax.tree.map(lambda g: g.astype(np.float32), grads)
+  for max_norm in (0.5, 100.0):
+    clip = optim.clip_by_global_norm(max_norm)
+    clipped, _ = clip.update(jax.tree.map(jnp.asarray, grads), clip.init(grads))
+    tensors = [torch.nn.Parameter(torch.zeros(g.shape)) for g in jax.tree.leaves(grads)]
+    for t, g in zip(tensors, jax.tree.leaves(grads)):
+      t.grad = torch.tensor(g)
+    norm = torch.nn.utils.clip_grad_norm_(tensors, max_norm)
+    assert (norm.item() > max_norm) == (max_norm == 0.5)
+    np.testing.assert_allclose(jnp.linalg.norm(optim.flat(jax.tree.leaves(grads))), norm.item(),
+                               rtol=1e-6)
+    for got, t in zip(jax.tree.leaves(clipped), tensors):
+      np.testing.assert_allclose(got, t.grad.numpy(), rtol=1e-6)
 
 
 def test_frozen_leaves_have_no_optimizer_state(rng):

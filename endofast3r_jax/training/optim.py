@@ -16,7 +16,7 @@ it would drift from the epoch-based StepLR, which depends on the step alone.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import jax
@@ -89,6 +89,28 @@ def _hold(inner_mask: Any, steps: int) -> optax.GradientTransformation:
       optax.scale_by_schedule(lambda count: (count >= steps).astype(jnp.float32)), inner_mask)
 
 
+def flat(leaves: Sequence[jax.Array]) -> jax.Array:
+  """``leaves`` as one float32 vector. A reduction over it (finiteness, a norm) is one XLA
+  operation instead of one per leaf: docs/training.md, "Per-leaf work"."""
+  if not leaves:
+    return jnp.zeros((0,), jnp.float32)
+  return jnp.concatenate([jnp.ravel(x).astype(jnp.float32) for x in leaves])
+
+
+def clip_by_global_norm(max_norm: float) -> optax.GradientTransformation:
+  """``optax.clip_by_global_norm`` (the same state and scaling) with the norm of :func:`flat`."""
+
+  def update(updates, state, params=None):
+    del params
+    norm = jnp.linalg.norm(flat(jax.tree.leaves(updates)))
+    unclipped = norm < max_norm
+    return jax.tree.map(
+        lambda u: jax.lax.select(unclipped, u, (u / norm.astype(u.dtype)) * max_norm),
+        updates), state
+
+  return optax.GradientTransformation(lambda params: optax.EmptyState(), update)
+
+
 def phase_optimizer(mask: Any, grad_clip_norm: float | None, learning_rate: float,
                     holds: tuple[tuple[Any, int], ...] = ()) -> optax.GradientTransformation:
   """One phase's clipped Adam on the leaves where ``mask`` (zero update, no state elsewhere).
@@ -99,7 +121,7 @@ def phase_optimizer(mask: Any, grad_clip_norm: float | None, learning_rate: floa
   ``(mask, steps)`` pairs (``optim.hold_steps``) whose trainable leaves get a zero update for
   the phase's first ``steps`` optimizer updates.
   """
-  clip = [optax.clip_by_global_norm(grad_clip_norm)] if grad_clip_norm else []
+  clip = [clip_by_global_norm(grad_clip_norm)] if grad_clip_norm else []
   held = [_hold(jax.tree.map(lambda t, h: h if t else optax.MaskedNode(), mask, hold_mask),
                 steps) for hold_mask, steps in holds]
   adam = optax.chain(

@@ -24,6 +24,7 @@ import numpy as np
 import optax
 
 from endofast3r_jax.data import pipeline
+from endofast3r_jax.training import optim
 from endofast3r_jax.training.state import TrainState
 
 PyTree = Any
@@ -53,17 +54,6 @@ def _trainable_leaves(tree: PyTree, mask: PyTree) -> list[jax.Array]:
   return [x for m, x in zip(jax.tree.leaves(mask), jax.tree.leaves(tree)) if m]
 
 
-def _all_finite(leaves: list[jax.Array]) -> jax.Array:
-  flags = [jnp.all(jnp.isfinite(x)) for x in leaves]
-  return jnp.all(jnp.stack(flags)) if flags else jnp.array(True)
-
-
-def _select(ok: jax.Array, new: PyTree, old: PyTree) -> PyTree:
-  # One conditional instead of a jnp.where per leaf: with a where on each param, statistic and
-  # optimizer-state leaf, XLA's CPU compile of the demo step took ~5 minutes instead of ~80 s.
-  return jax.lax.cond(ok, lambda: new, lambda: old)
-
-
 def _run_phase(phase: Phase, lr: jax.Array, params: PyTree, batch_stats: PyTree,
                opt_state: optax.OptState, batch: Mapping[str, jax.Array], rng: jax.Array):
   """One optimizer step; a non-finite loss or gradient leaves everything as it was."""
@@ -72,17 +62,23 @@ def _run_phase(phase: Phase, lr: jax.Array, params: PyTree, batch_stats: PyTree,
     return phase.loss_fn(freeze(p, phase.mask), batch_stats, batch, rng)
 
   (loss, aux), grads = jax.value_and_grad(loss_of, has_aux=True)(params)
-  trainable_grads = _trainable_leaves(grads, phase.mask)
-  ok = jnp.isfinite(loss) & _all_finite(trainable_grads)
-  updates, new_opt_state = phase.tx.update(
-      grads, optax.tree_utils.tree_set(opt_state, learning_rate=lr), params)
-  new_params = optax.apply_updates(params, updates)
-  new_batch_stats = aux.get('batch_stats', batch_stats)
-  params, batch_stats, opt_state = _select(
-      ok, (new_params, new_batch_stats, new_opt_state), (params, batch_stats, opt_state))
+  trainable_grads = optim.flat(_trainable_leaves(grads, phase.mask))
+  ok = jnp.isfinite(loss) & jnp.all(jnp.isfinite(trainable_grads))
+
+  def update():
+    updates, new_opt_state = phase.tx.update(
+        grads, optax.tree_utils.tree_set(opt_state, learning_rate=lr), params)
+    return (optax.apply_updates(params, updates), aux.get('batch_stats', batch_stats),
+            new_opt_state)
+
+  # One conditional around the whole update: a jnp.where per leaf made XLA's CPU compile of the
+  # demo step ~5 minutes instead of ~80 s, and the per-leaf optimizer work stays out of the
+  # step's top-level program (docs/training.md, "Per-leaf work").
+  params, batch_stats, opt_state = jax.lax.cond(
+      ok, update, lambda: (params, batch_stats, opt_state))
   metrics = {f'{phase.name}/{k}': v for k, v in aux.get('metrics', {}).items()}
   metrics[f'{phase.name}/loss'] = loss
-  metrics[f'{phase.name}/grad_norm'] = optax.global_norm(trainable_grads)
+  metrics[f'{phase.name}/grad_norm'] = jnp.linalg.norm(trainable_grads)
   return params, batch_stats, opt_state, ok, metrics, aux.get('outputs', {})
 
 

@@ -51,7 +51,7 @@ foundation: install $(FOUNDATION_DATA)/synthetic.json $(FOUNDATION_POSE_DATA)/sy
 	  --pose_data $(FOUNDATION_POSE_DATA) --out $(FOUNDATION)
 
 test: install-dev
-	$(PY) -m pytest -q -m "not slow" -n 2 --dist loadfile
+	$(PY) -m pytest -q -m "not slow" -n 2 --dist loadfile --no-loadscope-reorder
 
 test-slow: install-dev
 	$(PY) -m pytest -q -m slow

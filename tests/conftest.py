@@ -42,6 +42,30 @@ jax.config.update('jax_default_matmul_precision', 'highest')
 jax.config.update('jax_disable_most_optimizations', True)
 
 
+# The files that take longest (seconds of one worker, measured at 270fe95), in that order, start
+# first; the rest follow in name order. `make test` keeps this order (--no-loadscope-reorder,
+# pytest-xdist 3.8): xdist's own order, most tests first, left the real task's fixture to the
+# end, run by one worker while the other had nothing left (docs/training.md, "Compile time of
+# the test suite").
+LONGEST_FIRST = (
+    'test_task_real.py',  # 266 s
+    'test_objective.py',  # 217 s
+    'test_calibrate_head.py',  # 94 s
+    'test_data_synthetic.py',  # 93 s
+    'test_predict.py',  # 82 s
+    'test_foundation.py',  # 82 s
+    'test_benchmarks.py',  # 78 s
+    'test_pose_parity.py',  # 72 s
+    'test_training_loop.py',  # 55 s
+    'test_cli.py',  # 47 s
+)
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+  rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+  items.sort(key=lambda item: rank.get(item.path.name, len(LONGEST_FIRST)))
+
+
 @pytest.fixture(autouse=True)
 def optimised_compile_for_slow_tests(request):
   """The ``slow`` tests run real-size programs, whose run time the backend passes decide."""

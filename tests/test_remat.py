@@ -54,11 +54,14 @@ def _trained(params, seed: int = 3):
                                       for v, k in zip(leaves, keys)])
 
 
+def _in_adapter(path) -> bool:
+  return 'adapter' in [key.key for key in path]
+
+
 def _frozen_but_adapters(params):
   """stop_gradient on every leaf outside the adapters, as training/step.py freezes them."""
   return jax.tree_util.tree_map_with_path(
-      lambda path, p: p if 'adapter' in [q.key for q in path] else jax.lax.stop_gradient(p),
-      params)
+      lambda path, p: p if _in_adapter(path) else jax.lax.stop_gradient(p), params)
 
 
 @pytest.mark.parametrize('freeze', (False, True))
@@ -85,8 +88,7 @@ def test_same_parameters_values_and_gradients_as_the_plain_blocks(freeze):
   close(gx1, gx0)
   for a, b in zip(jax.tree.leaves(gp1), jax.tree.leaves(gp0)):
     close(a, b)
-  adapter_leaves = len(jax.tree.leaves(jax.tree_util.tree_map_with_path(
-      lambda path, g: g if 'adapter' in [q.key for q in path] else None, gp1)))
+  adapter_leaves = sum(_in_adapter(path) for path, _ in jax.tree_util.tree_leaves_with_path(gp1))
   nonzero = sum(bool(np.any(g != 0)) for g in jax.tree.leaves(gp1))
   assert nonzero == (adapter_leaves if freeze else len(jax.tree.leaves(gp1)))
 

@@ -62,8 +62,8 @@ def _run_phase(phase: Phase, lr: jax.Array, params: PyTree, batch_stats: PyTree,
     return phase.loss_fn(freeze(p, phase.mask), batch_stats, batch, rng)
 
   (loss, aux), grads = jax.value_and_grad(loss_of, has_aux=True)(params)
-  trainable_grads = optim.flat(_trainable_leaves(grads, phase.mask))
-  ok = jnp.isfinite(loss) & jnp.all(jnp.isfinite(trainable_grads))
+  flat_grads = optim.flat(_trainable_leaves(grads, phase.mask))
+  ok = jnp.isfinite(loss) & jnp.all(jnp.isfinite(flat_grads))
 
   def update():
     updates, new_opt_state = phase.tx.update(
@@ -78,7 +78,7 @@ def _run_phase(phase: Phase, lr: jax.Array, params: PyTree, batch_stats: PyTree,
       ok, update, lambda: (params, batch_stats, opt_state))
   metrics = {f'{phase.name}/{k}': v for k, v in aux.get('metrics', {}).items()}
   metrics[f'{phase.name}/loss'] = loss
-  metrics[f'{phase.name}/grad_norm'] = jnp.linalg.norm(trainable_grads)
+  metrics[f'{phase.name}/grad_norm'] = jnp.linalg.norm(flat_grads)
   return params, batch_stats, opt_state, ok, metrics, aux.get('outputs', {})
 
 

@@ -104,13 +104,14 @@ def synthetic_batch(config, batch: int) -> dict[str, np.ndarray]:
 
 
 def paper_config(batch: int, *, bf16: bool = False, remat: bool = False,
-                 fence: bool = False) -> ml_collections.ConfigDict:
+                 fence: bool = False, loop_blocks: bool = True) -> ml_collections.ConfigDict:
   """configs/scared.py at global batch ``batch`` with the precision options of the flags."""
   config = scared.get_config()
   config.optim.batch_size = batch
   config.precision.backbone_dtype = 'bfloat16' if bf16 else 'float32'
   config.precision.remat = remat
   config.precision.gradient_fence = fence
+  config.precision.loop_blocks = loop_blocks
   return config
 
 
@@ -127,6 +128,35 @@ def benchmark_task(config: ml_collections.ConfigDict) -> loop.Task:
       patterns=optim.phase_patterns(config))
 
 
+def jit_train_step(config: ml_collections.ConfigDict, mesh: step_lib.DataParallel,
+                   abstract_vars: dict, rng: jax.Array):
+  """(the jit-compiled train step of ``config``, its ``create_state(variables)``)."""
+  task = benchmark_task(config)
+  phases = loop.build_phases(task, abstract_vars['params'], config.optim)
+  create_state = lambda v: state_lib.create(v, {p.name: p.tx for p in phases}, rng)
+  schedule = optim.schedule_from_config(config.optim, task.steps_per_epoch)
+  return mesh.jit_step(step_lib.make_train_step(phases, schedule)), create_state
+
+
+def xla_flops(compiled) -> float:
+  cost = compiled.cost_analysis()
+  cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+  return float(cost.get('flops', float('nan')))
+
+
+def flops_per_step(config: ml_collections.ConfigDict, compiled, mesh: step_lib.DataParallel,
+                   abstract_vars: dict, rng: jax.Array, state, batch) -> float:
+  """XLA's FLOPs of one step. Its cost analysis counts a loop's body once, so where the
+  rematerialised blocks run as loops (``precision.loop_blocks``) the count comes from the same
+  step with the loops unrolled, compiled for that alone."""
+  if not (config.precision.remat and config.precision.loop_blocks):
+    return xla_flops(compiled)
+  unrolled = ml_collections.ConfigDict(config)
+  unrolled.precision.loop_blocks = False
+  step_fn, _ = jit_train_step(unrolled, mesh, abstract_vars, rng)
+  return xla_flops(step_fn.lower(state, batch).compile())
+
+
 def main() -> None:
   parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
   parser.add_argument('--steps', type=int, default=3,
@@ -134,7 +164,8 @@ def main() -> None:
   parser.add_argument('--compile-only', action='store_true',
                       help='stop after the compile: FLOPs and XLA buffer sizes, no step')
   parser.add_argument('--lower-only', action='store_true',
-                      help='trace on abstract inputs, FLOPs of the unoptimised program only')
+                      help='trace on abstract inputs, FLOPs of the unoptimised program only '
+                           '(its blocks unrolled: the cost analysis counts a loop body once)')
   parser.add_argument('--batch', type=int, default=4, help='global batch (4, the paper)')
   parser.add_argument('--matmul', type=int, default=4096, help='peak matmul size (4096)')
   parser.add_argument('--bf16', action='store_true', help='bfloat16 frozen-backbone compute')
@@ -142,21 +173,23 @@ def main() -> None:
   parser.add_argument('--fence', action='store_true',
                       help='precision.gradient_fence: finish each block\'s adapter gradients '
                            'before the block below starts its backward')
+  parser.add_argument('--unrolled', action='store_true',
+                      help='precision.loop_blocks=False: the rematerialised blocks unrolled, '
+                           'one copy each in the program, instead of one loop per run of '
+                           'equal blocks')
   args = parser.parse_args()
   print('command:', ' '.join([os.path.basename(sys.executable)] + sys.argv))
   print('XLA_FLAGS:', os.environ['XLA_FLAGS'])
 
-  config = paper_config(args.batch, bf16=args.bf16, remat=args.remat, fence=args.fence)
+  config = paper_config(args.batch, bf16=args.bf16, remat=args.remat, fence=args.fence,
+                        loop_blocks=not (args.unrolled or args.lower_only))
   task = benchmark_task(config)
 
   mesh = step_lib.DataParallel.create()
   mesh.check_batch_size(args.batch)
   rng = jax.random.PRNGKey(0)
   abstract_vars = jax.eval_shape(task.init_variables, rng)
-  phases = loop.build_phases(task, abstract_vars['params'], config.optim)
-  create_state = lambda v: state_lib.create(v, {p.name: p.tx for p in phases}, rng)
-  schedule = optim.schedule_from_config(config.optim, task.steps_per_epoch)
-  step_fn = mesh.jit_step(step_lib.make_train_step(phases, schedule))
+  step_fn, create_state = jit_train_step(config, mesh, abstract_vars, rng)
   if args.lower_only:
     batch = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype),
                          synthetic_batch(config, args.batch))
@@ -177,16 +210,14 @@ def main() -> None:
   t = time.perf_counter()
   compiled = lowered.compile()  # from JAX's persistent cache when JAX_COMPILATION_CACHE_DIR has it
   compile_s = time.perf_counter() - t
-  cost = compiled.cost_analysis()
-  cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-  flops = float(cost.get('flops', float('nan')))
+  flops = flops_per_step(config, compiled, mesh, abstract_vars, rng, state, batch)
 
   result = {
       'device': f'{jax.device_count()} x {jax.devices()[0].device_kind}',
       'malloc': xla_cpu.malloc_library(), 'batch': args.batch,
       'backbone_dtype': config.precision.backbone_dtype,
       'remat': config.precision.remat, 'gradient_fence': config.precision.gradient_fence,
-      'lower_s': round(lower_s, 1), 'compile_s': round(compile_s, 1),
+      'loop_blocks': config.precision.loop_blocks, 'lower_s': round(lower_s, 1), 'compile_s': round(compile_s, 1),
       'xla_buffers_gib': buffer_sizes_gib(compiled), 'flops_per_step': flops,
   }
   print('compiled:', json.dumps(result), flush=True)

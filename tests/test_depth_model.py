@@ -7,6 +7,7 @@ import pytest
 from flax import traverse_util
 
 from configs import default
+from endofast3r_jax import adapters as A
 from endofast3r_jax.models import depth_anything as da
 
 TINY = dict(width=32, depth=2, num_heads=2, features=8, out_channels=(8, 8, 8, 8),
@@ -119,3 +120,24 @@ def test_unknown_head_is_an_error(rng):
 def test_zero_shot_size_rule():
   assert da.zero_shot_input_size(480, 640) == (518, 686)
   assert da.zero_shot_input_size(256, 320) == (518, 644)
+
+
+def test_remat_loops_over_equal_blocks_give_the_plain_gradients(rng):
+  """Four adapted blocks with one rank and DPT outputs after blocks 1 and 3: two loops of two."""
+  x = jnp.asarray(rng.uniform(0, 1, (1, 42, 42, 3)), jnp.float32)
+  spec = A.AdapterSpec('domora', 4, 8, mora_dropout=0.0)
+  sizes = dict(head='endofast3r', depth=4, out_indices=(1, 1, 3, 3), adapter_specs=(spec,) * 4)
+  plain = _tiny(**sizes)
+  variables = _variables(plain, x)
+
+  def loss(params, model):
+    return sum(jnp.mean(d) for d in model.apply({'params': params}, x, train=True))
+
+  grad = lambda model: jax.jit(jax.grad(loss), static_argnums=1)(variables['params'], model)
+  g_plain = grad(plain)
+  for loop_blocks in (True, False):
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7),
+                 grad(_tiny(remat=True, loop_blocks=loop_blocks, **sizes)), g_plain)
+  adapters = [g for path, g in jax.tree_util.tree_leaves_with_path(g_plain)
+              if 'adapter' in str(path)]
+  assert adapters and all(float(jnp.abs(g).max()) > 0 for g in adapters)

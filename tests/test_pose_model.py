@@ -9,6 +9,7 @@ import torch
 from flax import traverse_util
 
 from configs import default
+from endofast3r_jax import adapters as A
 from endofast3r_jax.models.reloc3r import Reloc3r, pose_model_from_config
 from endofast3r_jax.weights.reloc3r import reloc3r_variables_from_state_dict
 from tests.pose_torch_reference import TorchReloc3r, randomize_
@@ -153,3 +154,27 @@ def test_rejects_bad_inputs(views):
     pairs((0, 2), (1, 0))
   with pytest.raises(ValueError, match='equal-length'):
     pairs((0, 1), (1,))
+
+
+def test_remat_loops_over_equal_blocks_give_the_unrolled_values_and_gradients(views):
+  """Three encoder and three decoder blocks with one DoMoRA rank: the encoder's three and the
+  decoder's first two (its last layer runs alone) are loops."""
+  spec = A.AdapterSpec('domora', 4, 8, mora_dropout=0.0)
+  sizes = dict(TINY, enc_depth=3, dec_depth=3, enc_adapters=(spec,) * 3,
+               dec_adapters=(spec,) * 3)
+  plain = Reloc3r(head='reloc3rx', **sizes)
+  params = jax.jit(plain.init)(jax.random.PRNGKey(0), *views)['params']
+  params = jax.tree.map(lambda p: p + 0.02 * jnp.cos(jnp.arange(p.size).reshape(p.shape)), params)
+
+  def loss(model):
+    def fn(params):
+      out = model.apply({'params': params}, *views, train=True)
+      return jnp.sum(out['pose'][:, :3]) + jnp.mean(out['tokens'][1] ** 2)
+    return jax.jit(jax.value_and_grad(fn))(params)
+
+  v0, g0 = loss(plain)
+  for loop_blocks in (True, False):
+    v, g = loss(Reloc3r(head='reloc3rx', remat=True, loop_blocks=loop_blocks, **sizes))
+    np.testing.assert_allclose(v, v0, rtol=1e-6)
+    for x, y in zip(jax.tree.leaves(g), jax.tree.leaves(g0)):
+      np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-6, rtol=1e-5)

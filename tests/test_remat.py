@@ -164,3 +164,82 @@ def test_xla_keeps_the_recomputation():
                               .cost_analysis()['flops'])
   plain, reference, ours = flops(_Mlps(False)), flops(_JaxRematMlps()), flops(_Mlps(True))
   assert plain < reference <= ours, (plain, reference, ours)
+
+
+# Ranks 4, 4, 4, 2, 2, 4: runs of three and two equal blocks, then one alone.
+_STACK_RANKS = (4, 4, 4, 2, 2, 4)
+
+
+class _Stack(nn.Module):
+  """Six DoMoRA encoder blocks through ``call_sequence``, or through ``call`` one block at a
+  time (``loop=None``)."""
+  loop: bool | None
+  dropout: float = 0.5
+
+  @nn.compact
+  def __call__(self, x: jnp.ndarray, train: bool) -> jnp.ndarray:
+    rope = croco.rope_tables(croco.patch_positions(*GRID), WIDTH // HEADS)
+    blocks = [croco.EncoderBlock(HEADS, 2.0, A.AdapterSpec('domora', r, 2 * r, mora_dropout=self.dropout),
+                                 name=f'blocks_{i}') for i, r in enumerate(_STACK_RANKS)]
+    if self.loop is None:
+      for block in blocks:
+        x = remat.call(block, x, rope=rope, train=train)
+      return x
+    return remat.call_sequence(blocks, x, loop=self.loop, rope=rope, train=train)
+
+
+def _stack_loss(loop: bool | None, dropout: float = 0.5):
+  x = _tokens()
+  weights = jax.random.normal(jax.random.PRNGKey(2), x.shape)
+  model = _Stack(loop, dropout)
+  return lambda p, x, key: jnp.sum(weights * model.apply(
+      {'params': _frozen_but_adapters(p)}, x, True, rngs={'dropout': key}))
+
+
+def test_runs_of_equal_blocks_as_loops_equal_the_blocks_one_by_one():
+  """Same parameter tree, values and gradients (adapters and input) with the same dropout
+  masks: a mask drawn otherwise at rate 0.5 would change the loss far beyond rounding."""
+  x = _tokens()
+  params = _trained(_Stack(None).init(jax.random.PRNGKey(1), x, True)['params'])
+  for loop in (True, False):
+    shapes = jax.eval_shape(lambda k, loop=loop: _Stack(loop).init(k, x, True),
+                            jax.random.PRNGKey(1))['params']
+    assert jax.tree.structure(shapes) == jax.tree.structure(params)
+  key = jax.random.PRNGKey(7)
+  results = {loop: jax.jit(jax.value_and_grad(_stack_loss(loop), argnums=(0, 1)))(params, x, key)
+             for loop in (None, True, False)}
+  (v0, (gp0, gx0)) = results[None]
+  other_masks = float(jax.jit(_stack_loss(None))(params, x, jax.random.PRNGKey(8)))
+  assert abs(other_masks - float(v0)) > 1e-2 * abs(float(v0))
+  close = lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=2e-6 * np.abs(b).max())
+  for loop in (True, False):
+    v, (gp, gx) = results[loop]
+    np.testing.assert_allclose(v, v0, rtol=1e-6)
+    close(gx, gx0)
+    assert jax.tree.structure(gp) == jax.tree.structure(gp0)
+    for a, b in zip(jax.tree.leaves(gp), jax.tree.leaves(gp0)):
+      close(a, b)
+  adapter_grads = [g for path, g in jax.tree_util.tree_leaves_with_path(gp0) if _in_adapter(path)]
+  assert all(np.any(g != 0) for g in adapter_grads)
+
+
+def test_a_loop_holds_one_copy_of_its_blocks():
+  """The compiled gradient of the looped stack has one while loop per run of equal blocks,
+  forward and backward, and fewer dot products than the unrolled one; unrolled, it has no
+  loop and XLA counts the FLOPs of every block. (No dropout: on CPU each mask's threefry is a
+  loop of its own.)"""
+  x = _tokens()
+  params = _Stack(None, 0.0).init(jax.random.PRNGKey(1), x, True)['params']
+
+  def compiled(loop: bool | None):
+    grad = jax.jit(jax.grad(_stack_loss(loop, 0.0)))
+    return grad.lower(params, x, jax.random.PRNGKey(7)).compile()
+
+  looped, unrolled, one_by_one = compiled(True), compiled(False), compiled(None)
+  count = lambda c, op: sum(f' {op}(' in line for line in c.as_text().splitlines())
+  assert count(looped, 'while') == 2 * 2  # runs of 3 and 2 blocks, forward and backward
+  assert count(unrolled, 'while') == count(one_by_one, 'while') == 0
+  assert count(looped, 'dot') < count(unrolled, 'dot')
+  flops = lambda c: float(c.cost_analysis()['flops'])
+  np.testing.assert_allclose(flops(unrolled), flops(one_by_one), rtol=1e-3)
+  assert flops(looped) < 0.8 * flops(unrolled)

@@ -53,6 +53,7 @@ class DepthAnythingV2(nn.Module):
   adapters: tuple[AdapterSpec | None, ...] = ()
   dtype: jnp.dtype | None = None
   remat: bool = False
+  loop_blocks: bool = True
 
   @nn.compact
   def __call__(self, x: jnp.ndarray, train: bool = False):
@@ -61,7 +62,7 @@ class DepthAnythingV2(nn.Module):
     chex.assert_rank(x, 4)
     chex.assert_axis_dimension(x, 3, 3)
     maps = DinoV2(self.backbone_config, self.pos_embed_interpolation, self.adapters, self.dtype,
-                  self.remat, name='backbone')(x, train=train)
+                  self.remat, self.loop_blocks, name='backbone')(x, train=train)
     fused = DPTNeck(self.features, self.out_channels, self.dtype, name='neck')(maps)
     activation = 'relu' if self.head == 'relative' else 'sigmoid'
     head = DepthHead(activation=activation, dtype=self.dtype, name='head')
@@ -79,7 +80,7 @@ def build_depth_anything(variant: str = 'vits', head: str = 'relative',
                          pos_embed_interpolation: str = 'hf',
                          adapter_specs: tuple[AdapterSpec | None, ...] = (),
                          dtype: jnp.dtype = jnp.float32, remat: bool = False,
-                         width: int | None = None, depth: int | None = None,
+                         loop_blocks: bool = True, width: int | None = None, depth: int | None = None,
                          num_heads: int | None = None, features: int | None = None,
                          out_channels: tuple[int, ...] | None = None,
                          out_indices: tuple[int, ...] | None = None) -> DepthAnythingV2:
@@ -101,12 +102,13 @@ def build_depth_anything(variant: str = 'vits', head: str = 'relative',
   return DepthAnythingV2(backbone_config=vit, features=int(features or default_features),
                          out_channels=channels, head=head,
                          pos_embed_interpolation=pos_embed_interpolation,
-                         adapters=tuple(adapter_specs), dtype=dtype, remat=remat)
+                         adapters=tuple(adapter_specs), dtype=dtype, remat=remat,
+                         loop_blocks=loop_blocks)
 
 
 def depth_model_from_config(depth_cfg: ml_collections.ConfigDict, dtype: jnp.dtype = jnp.float32,
-                            remat: bool = False,
-                            gradient_fence: bool = False) -> DepthAnythingV2:
+                            remat: bool = False, gradient_fence: bool = False,
+                            loop_blocks: bool = True) -> DepthAnythingV2:
   """The depth network described by ``config.model.depth`` (adapters on query and value)."""
   width = depth_cfg.width or VARIANTS[depth_cfg.variant].width
   specs = adapters.block_specs(width, width, gradient_fence=gradient_fence, **depth_cfg.adapter)
@@ -117,7 +119,7 @@ def depth_model_from_config(depth_cfg: ml_collections.ConfigDict, dtype: jnp.dty
     raise ValueError(f'model.depth.adapter.ranks has {len(specs)} entries for {blocks} blocks')
   return build_depth_anything(
       depth_cfg.variant, depth_cfg.head, depth_cfg.pos_embed_interpolation, specs, dtype, remat,
-      width=depth_cfg.width, depth=depth_cfg.depth, num_heads=depth_cfg.num_heads,
+      loop_blocks, width=depth_cfg.width, depth=depth_cfg.depth, num_heads=depth_cfg.num_heads,
       features=depth_cfg.features, out_channels=depth_cfg.out_channels,
       out_indices=depth_cfg.out_indices)
 

@@ -153,6 +153,7 @@ class DinoV2(nn.Module):
   adapters: tuple[AdapterSpec | None, ...] = ()
   dtype: jnp.dtype | None = None
   remat: bool = False
+  loop_blocks: bool = True  # with remat, equal neighbouring blocks as one loop (remat.call_sequence)
 
   @nn.compact
   def __call__(self, x: jnp.ndarray, masks: jnp.ndarray | None = None,
@@ -188,12 +189,15 @@ class DinoV2(nn.Module):
                                             self.pos_embed_interpolation).astype(dtype)
 
     norm = nn.LayerNorm(epsilon=1e-6, dtype=self.dtype, name='norm')
-    taken = {}
-    for i in range(cfg.depth):
-      spec = self.adapters[i] if self.adapters else None
-      block = Block(cfg.num_heads, cfg.mlp_ratio, spec, spec, self.dtype, name=f'blocks_{i}')
-      tokens = remat.call(block, tokens, rematerialise=self.remat, train=train)
-      if i in cfg.out_indices:
-        taken[i] = norm(tokens)[:, 1:].reshape(batch, *grid_hw, cfg.width)
+    specs = self.adapters or (None,) * cfg.depth
+    blocks = [Block(cfg.num_heads, cfg.mlp_ratio, spec, spec, self.dtype, name=f'blocks_{i}')
+              for i, spec in enumerate(specs)]
+    taken, start = {}, 0
+    # Every block runs (and so has parameters), those after the last out index too.
+    for end in sorted(set(cfg.out_indices)) + [cfg.depth - 1]:
+      tokens = remat.call_sequence(blocks[start:end + 1], tokens, rematerialise=self.remat,
+                                   loop=self.loop_blocks, train=train)
+      taken[end] = norm(tokens)[:, 1:].reshape(batch, *grid_hw, cfg.width)
+      start = end + 1
     return tuple(taken[i] for i in cfg.out_indices)
 

@@ -98,7 +98,8 @@ def build_model(config: ml_collections.ConfigDict) -> EndoFASt3r:
   """The full model of a run config (``config.model``, ``config.precision``)."""
   dtype = jnp.dtype(config.precision.backbone_dtype)
   memory = {'remat': bool(config.precision.remat),
-            'gradient_fence': bool(config.precision.gradient_fence)}
+            'gradient_fence': bool(config.precision.gradient_fence),
+            'loop_blocks': bool(config.precision.loop_blocks)}
   pose_cfg = config.model.pose
   width = int(pose_cfg.image_width)
   return EndoFASt3r(

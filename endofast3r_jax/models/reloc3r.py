@@ -157,7 +157,8 @@ class Reloc3r(nn.Module):
   dec_blocks_{i}, dec_norm, head.
 
   ``enc_adapters`` / ``dec_adapters`` hold one ``AdapterSpec | None`` per block for the fused
-  self-attention ``qkv`` (empty = no adapters). ``remat`` rematerialises each transformer block.
+  self-attention ``qkv`` (empty = no adapters). ``remat`` rematerialises each transformer block;
+  ``loop_blocks`` then runs each stretch of equal blocks as one loop (``remat.call_sequence``).
   ``dtype`` is the backbone compute dtype; params and the head stay float32.
   """
   enc_width: int = 1024
@@ -175,6 +176,7 @@ class Reloc3r(nn.Module):
   dec_adapters: tuple[AdapterSpec | None, ...] = ()
   rope_base: float = croco.ROPE_BASE
   remat: bool = False
+  loop_blocks: bool = True
   dtype: jnp.dtype | None = None
 
   def _adapter(self, specs: tuple[AdapterSpec | None, ...], i: int, depth: int,
@@ -194,11 +196,12 @@ class Reloc3r(nn.Module):
     positions = croco.patch_positions(height // p, width // p)
     rope = croco.rope_tables(positions, self.enc_width // self.enc_heads, self.rope_base)
     x = PatchEmbed(self.enc_width, p, self.dtype, name='patch_embed')(images)
-    for i in range(self.enc_depth):
-      block = croco.EncoderBlock(self.enc_heads, self.mlp_ratio,
+    blocks = [croco.EncoderBlock(self.enc_heads, self.mlp_ratio,
                                  self._adapter(self.enc_adapters, i, self.enc_depth, 'encoder'),
                                  self.dtype, name=f'enc_blocks_{i}')
-      x = remat.call(block, x, rematerialise=self.remat, rope=rope, train=train)
+              for i in range(self.enc_depth)]
+    x = remat.call_sequence(blocks, x, rematerialise=self.remat, loop=self.loop_blocks,
+                            rope=rope, train=train)
     x = nn.LayerNorm(epsilon=croco.LAYER_NORM_EPS, dtype=self.dtype, name='enc_norm')(x)
     return x, positions
 
@@ -214,16 +217,16 @@ class Reloc3r(nn.Module):
     rope = croco.rope_tables(positions, self.dec_width // self.dec_heads, self.rope_base)
     # Both sides of a layer run as one batch: x = [x1; x2] attends to memory [x2; x1].
     x = jnp.concatenate([x1, x2], axis=0)
-    for i in range(self.dec_depth):
-      layer = croco.DecoderBlock(self.dec_heads, self.mlp_ratio,
+    layers = [croco.DecoderBlock(self.dec_heads, self.mlp_ratio,
                                  self._adapter(self.dec_adapters, i, self.dec_depth, 'decoder'),
                                  self.dtype, name=f'dec_blocks_{i}')
-      if i == self.dec_depth - 1 and not view1_last:
-        queries, memory = x[batch:], x[:batch]
-      else:
-        queries, memory = x, jnp.concatenate([x[batch:], x[:batch]], axis=0)
-      x = remat.call(layer, queries, memory, rematerialise=self.remat, rope=rope,
-                     memory_rope=rope, train=train)
+              for i in range(self.dec_depth)]
+    with_memory = lambda x: (x, jnp.concatenate([x[batch:], x[:batch]], axis=0))
+    x = remat.call_sequence(layers[:-1], x, rematerialise=self.remat, loop=self.loop_blocks,
+                            feed=with_memory, rope=rope, memory_rope=rope, train=train)
+    queries, memory = with_memory(x) if view1_last else (x[batch:], x[:batch])
+    x = remat.call(layers[-1], queries, memory, rematerialise=self.remat, rope=rope,
+                   memory_rope=rope, train=train)
     x = nn.LayerNorm(epsilon=croco.LAYER_NORM_EPS, dtype=self.dtype, name='dec_norm')(x)
     return (x[:batch], x[batch:]) if view1_last else (None, x)
 
@@ -270,7 +273,8 @@ class Reloc3r(nn.Module):
 
 
 def pose_model_from_config(pose_cfg: Any, dtype: jnp.dtype = jnp.float32,
-                           remat: bool = False, gradient_fence: bool = False) -> Reloc3r:
+                           remat: bool = False, gradient_fence: bool = False,
+                           loop_blocks: bool = True) -> Reloc3r:
   """Build :class:`Reloc3r` from ``config.model.pose`` (adapters via ``adapters.block_specs``)."""
   enc_width, dec_width = pose_cfg.enc_width, pose_cfg.dec_width
   if pose_cfg.head not in HEADS:
@@ -286,7 +290,7 @@ def pose_model_from_config(pose_cfg: Any, dtype: jnp.dtype = jnp.float32,
       dec_adapters=adapters.block_specs(dec_width, 3 * dec_width, num_blocks=pose_cfg.dec_depth,
                                         gradient_fence=gradient_fence,
                                         **pose_cfg.adapter_decoder),
-      remat=remat, dtype=dtype)
+      remat=remat, loop_blocks=loop_blocks, dtype=dtype)
 
 
 # ------------------------------------------------------------------ preprocessing

@@ -18,7 +18,8 @@ only the parameters and inputs that carry a gradient (symbolic zeros), as JAX wo
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+import dataclasses
 from typing import Any
 
 import flax.linen as nn
@@ -72,13 +73,87 @@ def call(block: nn.Module, *inputs: jnp.ndarray, rematerialise: bool = True,
   parent = block.parent
   if not rematerialise or parent.is_initializing():
     return block(*inputs, **constants)
+  arrays, static = _split_constants(constants)
+  return _rematerialised(block, static)(parent.variables['params'][block.name],
+                                        _dropout_key(parent), arrays, *inputs)
+
+
+def _alone(x: jnp.ndarray) -> tuple[jnp.ndarray]:
+  return (x,)
+
+
+def call_sequence(blocks: Sequence[nn.Module], x: jnp.ndarray, *, rematerialise: bool = True,
+                  loop: bool = True,
+                  feed: Callable[[jnp.ndarray], tuple[jnp.ndarray, ...]] = _alone,
+                  **constants: Any) -> jnp.ndarray:
+  """``x`` through ``blocks`` in order, block i taking ``feed(x)`` (default ``(x,)``), each as
+  :func:`call`.
+
+  With ``rematerialise``, each run of consecutive blocks with the same definition (a DoMoRA
+  rank shared by neighbours) is one ``lax.scan`` over their parameters, stacked as the step
+  runs: the program holds one copy of the block for the run, not one per block, which the
+  compile and the persistent cache's load grow with (docs/training.md, "Blocks as loops"). The
+  values, the dropout keys and so the masks are those of :func:`call` block by block.
+  ``loop=False`` unrolls each scan: the same computation as one program per block, whose XLA
+  cost analysis counts every block (it counts a loop's body once).
+  """
+  if not blocks:
+    return x
+  parent = blocks[0].parent
+  if not rematerialise or parent.is_initializing():
+    for block in blocks:
+      x = call(block, *feed(x), rematerialise=rematerialise, **constants)
+    return x
+  arrays, static = _split_constants(constants)
+  for run in _runs_of_equal_blocks(blocks):
+    rematerialised = _rematerialised(run[0], static)
+    params = [parent.variables['params'][block.name] for block in run]
+    keys = [_dropout_key(parent) for _ in run]
+    if len(run) == 1:
+      x = rematerialised(params[0], keys[0], arrays, *feed(x))
+      continue
+
+    def step(x: jnp.ndarray, per_block: tuple[Any, Any]) -> tuple[jnp.ndarray, None]:
+      block_params, key = per_block
+      return rematerialised(block_params, key, arrays, *feed(x)), None
+
+    stacked = jax.tree.map(lambda *leaves: jnp.stack(leaves), *params)
+    x, _ = jax.lax.scan(step, x, (stacked, None if keys[0] is None else jnp.stack(keys)),
+                        unroll=1 if loop else len(run))
+  return x
+
+
+def _definition(block: nn.Module) -> tuple[Any, ...]:
+  return (type(block),) + tuple(getattr(block, field.name) for field in dataclasses.fields(block)
+                                if field.name not in ('parent', 'name'))
+
+
+def _runs_of_equal_blocks(blocks: Sequence[nn.Module]) -> list[list[nn.Module]]:
+  runs: list[list[nn.Module]] = []
+  for block in blocks:
+    if runs and _definition(runs[-1][0]) == _definition(block):
+      runs[-1].append(block)
+    else:
+      runs.append([block])
+  return runs
+
+
+def _split_constants(constants: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+  """The array constants (passed to the custom VJP as arguments) and the static rest."""
+  arrays = {k: v for k, v in constants.items() if _is_array_tree(v)}
+  return arrays, {k: v for k, v in constants.items() if k not in arrays}
+
+
+def _dropout_key(parent: nn.Module) -> jax.Array | None:
+  return parent.make_rng(DROPOUT) if parent.has_rng(DROPOUT) else None
+
+
+def _rematerialised(block: nn.Module, static: dict[str, Any]) -> Callable[..., jnp.ndarray]:
+  """``block`` as ``f(params, rng, arrays, *inputs)`` whose backward recomputes it (module
+  docstring)."""
   # Plain JAX below: flax's lifted custom_vjp would close over the caller's key, and a closure
   # over array constants (RoPE tables) would leak them as tracers of the enclosing jit; both
   # are passed in as arguments without a cotangent.
-  params = parent.variables['params'][block.name]
-  rng = parent.make_rng(DROPOUT) if parent.has_rng(DROPOUT) else None
-  arrays = {k: v for k, v in constants.items() if _is_array_tree(v)}
-  static = {k: v for k, v in constants.items() if k not in arrays}
   module = block.clone(parent=None)
 
   def pure(params: Any, rng: jax.Array | None, arrays: dict[str, Any],
@@ -119,4 +194,4 @@ def call(block: nn.Module, *inputs: jnp.ndarray, rematerialise: bool = True,
 
   rematerialised = jax.custom_vjp(pure)
   rematerialised.defvjp(forward, backward, symbolic_zeros=True)
-  return rematerialised(params, rng, arrays, *inputs)
+  return rematerialised

@@ -21,6 +21,7 @@ a minute and a few GB, to compare the FLOPs of two versions of the step).
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import os
 import resource
@@ -151,7 +152,7 @@ def flops_per_step(config: ml_collections.ConfigDict, compiled, mesh: step_lib.D
   step with the loops unrolled, compiled for that alone."""
   if not (config.precision.remat and config.precision.loop_blocks):
     return xla_flops(compiled)
-  unrolled = ml_collections.ConfigDict(config)
+  unrolled = copy.deepcopy(config)
   unrolled.precision.loop_blocks = False
   step_fn, _ = jit_train_step(unrolled, mesh, abstract_vars, rng)
   return xla_flops(step_fn.lower(state, batch).compile())

@@ -1,7 +1,7 @@
 r"""Train-step cost at the paper's full configuration, on whatever device is present.
 
     python benchmarks/train_step.py [--steps 3] [--batch 4] [--bf16] [--remat] [--fence]
-                                    [--compile-only | --lower-only]
+                                    [--unrolled] [--compile-only | --lower-only]
 
 Batch 4 of 256x320 frames (F = 3), Depth Anything V2 Small + DoMoRA, Reloc3r-512 (ViT-L
 encoder, ViT-B decoder at 400x512) + DoMoRA with the Reloc3rX head, the AF-SfMLearner flow
@@ -9,7 +9,9 @@ nets, random weights. Reports the trace and compile times (the compile comes fro
 persistent cache when ``JAX_COMPILATION_CACHE_DIR`` names a folder that holds it), the median
 step time, the peak device memory (where the backend reports it; the host's peak RSS on CPU),
 XLA's buffer assignment (arguments, outputs, temporaries), the FLOPs of one step from XLA's
-cost analysis and the achieved FLOP/s against a float32 matmul peak measured in the same run,
+cost analysis (with ``--remat``, of the step with its block loops unrolled, compiled for that:
+the analysis counts a loop's body once) and the achieved FLOP/s against a float32 matmul peak
+measured in the same run,
 and the malloc in use (``LD_PRELOAD=libtcmalloc_minimal.so.4`` preloads a caching one:
 docs/training.md, "The malloc on CPU"). Slow on CPU: use
 ``--steps 0`` (time the first step itself) or ``--compile-only`` (compile, FLOPs and buffer

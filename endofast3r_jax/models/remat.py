@@ -14,6 +14,9 @@ inputs, parameters and dropout key each plus ``0 · Σ cotangent`` (not folded, 
 semantics), so block i's recomputation cannot start before block i+1's backward has produced
 block i's output cotangent, and nothing in it equals a forward-pass value. It differentiates
 only the parameters and inputs that carry a gradient (symbolic zeros), as JAX would.
+
+:func:`call_sequence` applies a stack of blocks; rematerialised, each run of neighbouring equal
+blocks is one loop over their stacked parameters (``precision.loop_blocks``).
 """
 
 from __future__ import annotations

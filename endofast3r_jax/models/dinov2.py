@@ -194,10 +194,11 @@ class DinoV2(nn.Module):
               for i, spec in enumerate(specs)]
     taken, start = {}, 0
     # Every block runs (and so has parameters), those after the last out index too.
-    for end in sorted(set(cfg.out_indices)) + [cfg.depth - 1]:
+    for end in sorted(set(cfg.out_indices) | {cfg.depth - 1}):
       tokens = remat.call_sequence(blocks[start:end + 1], tokens, rematerialise=self.remat,
                                    loop=self.loop_blocks, train=train)
-      taken[end] = norm(tokens)[:, 1:].reshape(batch, *grid_hw, cfg.width)
+      if end in cfg.out_indices:
+        taken[end] = norm(tokens)[:, 1:].reshape(batch, *grid_hw, cfg.width)
       start = end + 1
     return tuple(taken[i] for i in cfg.out_indices)
 

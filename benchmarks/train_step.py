@@ -220,7 +220,8 @@ def main() -> None:
       'malloc': xla_cpu.malloc_library(), 'batch': args.batch,
       'backbone_dtype': config.precision.backbone_dtype,
       'remat': config.precision.remat, 'gradient_fence': config.precision.gradient_fence,
-      'loop_blocks': config.precision.loop_blocks, 'lower_s': round(lower_s, 1), 'compile_s': round(compile_s, 1),
+      'loop_blocks': config.precision.loop_blocks,
+      'lower_s': round(lower_s, 1), 'compile_s': round(compile_s, 1),
       'xla_buffers_gib': buffer_sizes_gib(compiled), 'flops_per_step': flops,
   }
   print('compiled:', json.dumps(result), flush=True)

@@ -179,8 +179,9 @@ class _Stack(nn.Module):
   @nn.compact
   def __call__(self, x: jnp.ndarray, train: bool) -> jnp.ndarray:
     rope = croco.rope_tables(croco.patch_positions(*GRID), WIDTH // HEADS)
-    blocks = [croco.EncoderBlock(HEADS, 2.0, A.AdapterSpec('domora', r, 2 * r, mora_dropout=self.dropout),
-                                 name=f'blocks_{i}') for i, r in enumerate(_STACK_RANKS)]
+    spec = lambda r: A.AdapterSpec('domora', r, 2 * r, mora_dropout=self.dropout)
+    blocks = [croco.EncoderBlock(HEADS, 2.0, spec(r), name=f'blocks_{i}')
+              for i, r in enumerate(_STACK_RANKS)]
     if self.loop is None:
       for block in blocks:
         x = remat.call(block, x, rope=rope, train=train)

@@ -109,12 +109,12 @@ def call_sequence(blocks: Sequence[nn.Module], x: jnp.ndarray, *, rematerialise:
     return x
   arrays, static = _split_constants(constants)
   for run in _runs_of_equal_blocks(blocks):
+    if len(run) == 1:
+      x = call(run[0], *feed(x), **constants)
+      continue
     rematerialised = _rematerialised(run[0], static)
     params = [parent.variables['params'][block.name] for block in run]
     keys = [_dropout_key(parent) for _ in run]
-    if len(run) == 1:
-      x = rematerialised(params[0], keys[0], arrays, *feed(x))
-      continue
 
     def step(x: jnp.ndarray, per_block: tuple[Any, Any]) -> tuple[jnp.ndarray, None]:
       block_params, key = per_block

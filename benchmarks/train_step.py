@@ -9,7 +9,7 @@ nets, random weights. Reports the trace and compile times (the compile comes fro
 persistent cache when ``JAX_COMPILATION_CACHE_DIR`` names a folder that holds it), the median
 step time, the peak device memory (where the backend reports it; the host's peak RSS on CPU),
 XLA's buffer assignment (arguments, outputs, temporaries), the FLOPs of one step from XLA's
-cost analysis (with ``--remat``, of the step with its block loops unrolled, compiled for that:
+cost analysis (of the step with its block loops unrolled, compiled for that:
 the analysis counts a loop's body once) and the achieved FLOP/s against a float32 matmul peak
 measured in the same run,
 and the malloc in use (``LD_PRELOAD=libtcmalloc_minimal.so.4`` preloads a caching one:
@@ -149,10 +149,10 @@ def xla_flops(compiled) -> float:
 
 def flops_per_step(config: ml_collections.ConfigDict, compiled, mesh: step_lib.DataParallel,
                    abstract_vars: dict, rng: jax.Array, state, batch) -> float:
-  """XLA's FLOPs of one step. Its cost analysis counts a loop's body once, so where the
-  rematerialised blocks run as loops (``precision.loop_blocks``) the count comes from the same
-  step with the loops unrolled, compiled for that alone."""
-  if not (config.precision.remat and config.precision.loop_blocks):
+  """XLA's FLOPs of one step. Its cost analysis counts a loop's body once, so where the blocks
+  run as loops (``precision.loop_blocks``) the count comes from the same step with the loops
+  unrolled, compiled for that alone."""
+  if not config.precision.loop_blocks:
     return xla_flops(compiled)
   unrolled = copy.deepcopy(config)
   unrolled.precision.loop_blocks = False
@@ -177,7 +177,7 @@ def main() -> None:
                       help='precision.gradient_fence: finish each block\'s adapter gradients '
                            'before the block below starts its backward')
   parser.add_argument('--unrolled', action='store_true',
-                      help='precision.loop_blocks=False: the rematerialised blocks unrolled, '
+                      help='precision.loop_blocks=False: the transformer blocks unrolled, '
                            'one copy each in the program, instead of one loop per run of '
                            'equal blocks')
   args = parser.parse_args()

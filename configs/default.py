@@ -196,9 +196,9 @@ def get_config() -> ml_collections.ConfigDict:
       # Make each block's backward finish its adapter gradients before the block below starts
       # (adapters.gradient_fence): XLA otherwise defers them to the end of the backward pass.
       'gradient_fence': False,
-      # With remat, run each stretch of neighbouring blocks that share a DoMoRA rank as one
-      # loop: a smaller program that compiles, and loads from the cache, faster. False unrolls
-      # it (the same values; XLA's cost analysis then counts every block). docs/training.md.
+      # Run each stretch of neighbouring blocks that share a DoMoRA rank as one loop: a smaller
+      # program that compiles, and loads from the cache, faster. False unrolls it (the same
+      # values; XLA's cost analysis then counts every block). docs/training.md.
       'loop_blocks': True,
   })
 

@@ -122,22 +122,26 @@ def test_zero_shot_size_rule():
   assert da.zero_shot_input_size(256, 320) == (518, 644)
 
 
-def test_remat_loops_over_equal_blocks_give_the_plain_gradients(rng):
-  """Four adapted blocks with one rank and DPT outputs after blocks 1 and 3: two loops of two."""
+def test_loops_over_equal_blocks_give_the_unrolled_gradients(rng):
+  """Four adapted blocks with one rank and DPT outputs after blocks 1 and 3: two loops of two.
+  Plain or rematerialised, looped or unrolled: the same gradients, MoRA's dropout masks (rate
+  0.5) included."""
   x = jnp.asarray(rng.uniform(0, 1, (1, 42, 42, 3)), jnp.float32)
-  spec = A.AdapterSpec('domora', 4, 8, mora_dropout=0.0)
+  spec = A.AdapterSpec('domora', 4, 8, mora_dropout=0.5)
   sizes = dict(head='endofast3r', depth=4, out_indices=(1, 1, 3, 3), adapter_specs=(spec,) * 4)
-  plain = _tiny(**sizes)
-  variables = _variables(plain, x)
+  unrolled = _tiny(loop_blocks=False, **sizes)
+  variables = _variables(unrolled, x)
 
   def loss(params, model):
-    return sum(jnp.mean(d) for d in model.apply({'params': params}, x, train=True))
+    depths = model.apply({'params': params}, x, train=True,
+                         rngs={'dropout': jax.random.PRNGKey(5)})
+    return sum(jnp.mean(d) for d in depths)
 
   grad = lambda model: jax.jit(jax.grad(loss), static_argnums=1)(variables['params'], model)
-  g_plain = grad(plain)
-  for loop_blocks in (True, False):
+  g_unrolled = grad(unrolled)
+  for remat, loop_blocks in ((False, True), (True, True), (True, False)):
     jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7),
-                 grad(_tiny(remat=True, loop_blocks=loop_blocks, **sizes)), g_plain)
-  adapters = [g for path, g in jax.tree_util.tree_leaves_with_path(g_plain)
+                 grad(_tiny(remat=remat, loop_blocks=loop_blocks, **sizes)), g_unrolled)
+  adapters = [g for path, g in jax.tree_util.tree_leaves_with_path(g_unrolled)
               if 'adapter' in str(path)]
   assert adapters and all(float(jnp.abs(g).max()) > 0 for g in adapters)

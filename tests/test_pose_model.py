@@ -156,25 +156,27 @@ def test_rejects_bad_inputs(views):
     pairs((0, 1), (1,))
 
 
-def test_remat_loops_over_equal_blocks_give_the_unrolled_values_and_gradients(views):
+def test_loops_over_equal_blocks_give_the_unrolled_values_and_gradients(views):
   """Three encoder and three decoder blocks with one DoMoRA rank: the encoder's three and the
-  decoder's first two (its last layer runs alone) are loops."""
-  spec = A.AdapterSpec('domora', 4, 8, mora_dropout=0.0)
+  decoder's first two (its last layer runs alone) are loops. Plain or rematerialised, looped or
+  unrolled, the values and gradients are the same, MoRA's dropout masks (rate 0.5) included."""
+  spec = A.AdapterSpec('domora', 4, 8, mora_dropout=0.5)
   sizes = dict(TINY, enc_depth=3, dec_depth=3, enc_adapters=(spec,) * 3,
                dec_adapters=(spec,) * 3)
-  plain = Reloc3r(head='reloc3rx', **sizes)
-  params = jax.jit(plain.init)(jax.random.PRNGKey(0), *views)['params']
+  unrolled = Reloc3r(head='reloc3rx', loop_blocks=False, **sizes)
+  params = jax.jit(unrolled.init)(jax.random.PRNGKey(0), *views)['params']
   params = jax.tree.map(lambda p: p + 0.02 * jnp.cos(jnp.arange(p.size).reshape(p.shape)), params)
 
   def loss(model):
     def fn(params):
-      out = model.apply({'params': params}, *views, train=True)
+      out = model.apply({'params': params}, *views, train=True,
+                        rngs={'dropout': jax.random.PRNGKey(5)})
       return jnp.sum(out['pose'][:, :3]) + jnp.mean(out['tokens'][1] ** 2)
     return jax.jit(jax.value_and_grad(fn))(params)
 
-  v0, g0 = loss(plain)
-  for loop_blocks in (True, False):
-    v, g = loss(Reloc3r(head='reloc3rx', remat=True, loop_blocks=loop_blocks, **sizes))
+  v0, g0 = loss(unrolled)
+  for remat, loop_blocks in ((False, True), (True, True), (True, False)):
+    v, g = loss(Reloc3r(head='reloc3rx', remat=remat, loop_blocks=loop_blocks, **sizes))
     np.testing.assert_allclose(v, v0, rtol=1e-6)
     for x, y in zip(jax.tree.leaves(g), jax.tree.leaves(g0)):
       np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-6, rtol=1e-5)

@@ -1,5 +1,6 @@
-"""models/remat.call: the plain block's values and gradients, the forward pass's dropout masks in
-the recomputation, a recomputation XLA keeps, and one that waits for the whole cotangent."""
+"""models/remat: the plain block's values, gradients and dropout masks, the forward pass's masks
+in the recomputation, a recomputation XLA keeps, one that waits for the whole cotangent, and
+runs of equal blocks as loops."""
 
 import flax.linen as nn
 import jax
@@ -66,9 +67,10 @@ def _frozen_but_adapters(params):
 
 @pytest.mark.parametrize('freeze', (False, True))
 def test_same_parameters_values_and_gradients_as_the_plain_blocks(freeze):
-  """With ``freeze``, the backward differentiates the adapters alone (symbolic zeros)."""
+  """With ``freeze``, the backward differentiates the adapters alone (symbolic zeros). Both
+  draw MoRA's dropout masks (rate 0.5) from the same key per block."""
   x = _tokens()
-  plain, rematerialised = (_Encoder(flag, _adapter(0.0)) for flag in (False, True))
+  plain, rematerialised = (_Encoder(flag, _adapter(0.5)) for flag in (False, True))
   params = plain.init(jax.random.PRNGKey(1), x, True)['params']
   shapes = jax.eval_shape(lambda k: rematerialised.init(k, x, True),
                           jax.random.PRNGKey(1))['params']
@@ -78,7 +80,8 @@ def test_same_parameters_values_and_gradients_as_the_plain_blocks(freeze):
 
   def value_and_grads(model):
     frozen = _frozen_but_adapters if freeze else lambda p: p
-    loss = lambda p, x: jnp.sum(weights * model.apply({'params': frozen(p)}, x, True))
+    loss = lambda p, x: jnp.sum(weights * model.apply({'params': frozen(p)}, x, True,
+                                                      rngs={'dropout': jax.random.PRNGKey(7)}))
     return jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))(params, x)
 
   (v0, (gp0, gx0)), (v1, (gp1, gx1)) = value_and_grads(plain), value_and_grads(rematerialised)
@@ -172,9 +175,10 @@ _STACK_RANKS = (4, 4, 4, 2, 2, 4)
 
 class _Stack(nn.Module):
   """Six DoMoRA encoder blocks through ``call_sequence``, or through ``call`` one block at a
-  time (``loop=None``)."""
+  time (``loop=None``), rematerialised or plain."""
   loop: bool | None
   dropout: float = 0.5
+  rematerialise: bool = True
 
   @nn.compact
   def __call__(self, x: jnp.ndarray, train: bool) -> jnp.ndarray:
@@ -184,37 +188,40 @@ class _Stack(nn.Module):
               for i, r in enumerate(_STACK_RANKS)]
     if self.loop is None:
       for block in blocks:
-        x = remat.call(block, x, rope=rope, train=train)
+        x = remat.call(block, x, rematerialise=self.rematerialise, rope=rope, train=train)
       return x
-    return remat.call_sequence(blocks, x, loop=self.loop, rope=rope, train=train)
+    return remat.call_sequence(blocks, x, rematerialise=self.rematerialise, loop=self.loop,
+                               rope=rope, train=train)
 
 
-def _stack_loss(loop: bool | None, dropout: float = 0.5):
+def _stack_loss(loop: bool | None, dropout: float = 0.5, rematerialise: bool = True):
   x = _tokens()
   weights = jax.random.normal(jax.random.PRNGKey(2), x.shape)
-  model = _Stack(loop, dropout)
+  model = _Stack(loop, dropout, rematerialise)
   return lambda p, x, key: jnp.sum(weights * model.apply(
       {'params': _frozen_but_adapters(p)}, x, True, rngs={'dropout': key}))
 
 
-def test_runs_of_equal_blocks_as_loops_equal_the_blocks_one_by_one():
-  """Same parameter tree, values and gradients (adapters and input) with the same dropout
-  masks: a mask drawn otherwise at rate 0.5 would change the loss far beyond rounding."""
+@pytest.mark.parametrize('rematerialise', (True, False))
+def test_runs_of_equal_blocks_as_loops_equal_the_blocks_one_by_one(rematerialise):
+  """Same parameter tree, values and gradients (adapters and input) as the rematerialised
+  blocks one by one, with the same dropout masks, looped or unrolled (and plain, block by
+  block): a mask drawn otherwise at rate 0.5 would change the loss far beyond rounding."""
   x = _tokens()
   params = _trained(_Stack(None).init(jax.random.PRNGKey(1), x, True)['params'])
   for loop in (True, False):
-    shapes = jax.eval_shape(lambda k, loop=loop: _Stack(loop).init(k, x, True),
-                            jax.random.PRNGKey(1))['params']
+    shapes = jax.eval_shape(lambda k, loop=loop: _Stack(loop, rematerialise=rematerialise)
+                            .init(k, x, True), jax.random.PRNGKey(1))['params']
     assert jax.tree.structure(shapes) == jax.tree.structure(params)
   key = jax.random.PRNGKey(7)
-  results = {loop: jax.jit(jax.value_and_grad(_stack_loss(loop), argnums=(0, 1)))(params, x, key)
-             for loop in (None, True, False)}
-  (v0, (gp0, gx0)) = results[None]
+  value_and_grad = lambda loop, flag: jax.jit(jax.value_and_grad(
+      _stack_loss(loop, rematerialise=flag), argnums=(0, 1)))(params, x, key)
+  v0, (gp0, gx0) = value_and_grad(None, True)
   other_masks = float(jax.jit(_stack_loss(None))(params, x, jax.random.PRNGKey(8)))
   assert abs(other_masks - float(v0)) > 1e-2 * abs(float(v0))
   close = lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=2e-6 * np.abs(b).max())
-  for loop in (True, False):
-    v, (gp, gx) = results[loop]
+  for loop in (True, False) if rematerialise else (True, False, None):
+    v, (gp, gx) = value_and_grad(loop, rematerialise)
     np.testing.assert_allclose(v, v0, rtol=1e-6)
     close(gx, gx0)
     assert jax.tree.structure(gp) == jax.tree.structure(gp0)
@@ -224,16 +231,17 @@ def test_runs_of_equal_blocks_as_loops_equal_the_blocks_one_by_one():
   assert all(np.any(g != 0) for g in adapter_grads)
 
 
-def test_a_loop_holds_one_copy_of_its_blocks():
+@pytest.mark.parametrize('rematerialise', (True, False))
+def test_a_loop_holds_one_copy_of_its_blocks(rematerialise):
   """The compiled gradient of the looped stack has one while loop per run of equal blocks,
   forward and backward, and fewer dot products than the unrolled one; unrolled, it has no
-  loop and XLA counts the FLOPs of every block. (No dropout: on CPU each mask's threefry is a
-  loop of its own.)"""
+  loop and XLA counts the FLOPs of every block (plain, with the elementwise work that its
+  backward recomputes). (No dropout: on CPU each mask's threefry is a loop of its own.)"""
   x = _tokens()
   params = _Stack(None, 0.0).init(jax.random.PRNGKey(1), x, True)['params']
 
   def compiled(loop: bool | None):
-    grad = jax.jit(jax.grad(_stack_loss(loop, 0.0)))
+    grad = jax.jit(jax.grad(_stack_loss(loop, 0.0, rematerialise)))
     return grad.lower(params, x, jax.random.PRNGKey(7)).compile()
 
   looped, unrolled, one_by_one = compiled(True), compiled(False), compiled(None)
@@ -242,5 +250,21 @@ def test_a_loop_holds_one_copy_of_its_blocks():
   assert count(unrolled, 'while') == count(one_by_one, 'while') == 0
   assert count(looped, 'dot') < count(unrolled, 'dot')
   flops = lambda c: float(c.cost_analysis()['flops'])
-  np.testing.assert_allclose(flops(unrolled), flops(one_by_one), rtol=1e-3)
+  if rematerialise:
+    np.testing.assert_allclose(flops(unrolled), flops(one_by_one), rtol=1e-3)
+  else:  # the elementwise work that the saved dots leave to the backward: 3 % here
+    assert flops(one_by_one) < flops(unrolled) < 1.05 * flops(one_by_one)
   assert flops(looped) < 0.8 * flops(unrolled)
+
+
+def test_a_plain_loop_keeps_only_its_matmul_outputs():
+  """A plain loop's residuals are stacked loop outputs, which XLA cannot fuse away: saving the
+  dot outputs alone, it needs less memory for the backward than the plain blocks one by one."""
+  x = _tokens()
+  params = _Stack(None, 0.0).init(jax.random.PRNGKey(1), x, True)['params']
+
+  def temporaries(loop: bool | None) -> int:
+    grad = jax.jit(jax.grad(_stack_loss(loop, 0.0, rematerialise=False)))
+    return grad.lower(params, x, jax.random.PRNGKey(7)).compile().memory_analysis().temp_size_in_bytes
+
+  assert temporaries(True) < temporaries(None)

@@ -153,7 +153,7 @@ class DinoV2(nn.Module):
   adapters: tuple[AdapterSpec | None, ...] = ()
   dtype: jnp.dtype | None = None
   remat: bool = False
-  loop_blocks: bool = True  # with remat, equal neighbours as one loop (remat.call_sequence)
+  loop_blocks: bool = True  # equal neighbours as one loop (remat.call_sequence)
 
   @nn.compact
   def __call__(self, x: jnp.ndarray, masks: jnp.ndarray | None = None,

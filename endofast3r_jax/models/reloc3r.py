@@ -158,7 +158,7 @@ class Reloc3r(nn.Module):
 
   ``enc_adapters`` / ``dec_adapters`` hold one ``AdapterSpec | None`` per block for the fused
   self-attention ``qkv`` (empty = no adapters). ``remat`` rematerialises each transformer block;
-  ``loop_blocks`` then runs each stretch of equal blocks as one loop (``remat.call_sequence``).
+  ``loop_blocks`` runs each stretch of equal blocks as one loop (``remat.call_sequence``).
   ``dtype`` is the backbone compute dtype; params and the head stay float32.
   """
   enc_width: int = 1024

@@ -15,8 +15,8 @@ semantics), so block i's recomputation cannot start before block i+1's backward 
 block i's output cotangent, and nothing in it equals a forward-pass value. It differentiates
 only the parameters and inputs that carry a gradient (symbolic zeros), as JAX would.
 
-:func:`call_sequence` applies a stack of blocks; rematerialised, each run of neighbouring equal
-blocks is one loop over their stacked parameters (``precision.loop_blocks``).
+:func:`call_sequence` applies a stack of blocks, each run of neighbouring equal blocks as one
+loop over their stacked parameters (``precision.loop_blocks``), rematerialised or not.
 """
 
 from __future__ import annotations
@@ -69,16 +69,16 @@ def call(block: nn.Module, *inputs: jnp.ndarray, rematerialise: bool = True,
   are kept for the backward pass, which recomputes the block once its output's cotangent exists.
 
   ``inputs`` are the arrays gradients flow to (tokens, a decoder's memory); ``constants`` are
-  the rest (RoPE tables, ``train``), which get no gradient. Dropout inside a rematerialised
-  block draws its masks from one ``'dropout'`` key taken here, the same in the forward pass and
-  the recomputation (the masks differ from the plain block's, not their distribution).
+  the rest (RoPE tables, ``train``), which get no gradient. Dropout inside the block draws its
+  masks from one ``'dropout'`` key taken here from the caller, so they do not depend on
+  ``rematerialise``: the forward pass and the recomputation use the same masks.
   """
   parent = block.parent
-  if not rematerialise or parent.is_initializing():
+  if parent.is_initializing():
     return block(*inputs, **constants)
   arrays, static = _split_constants(constants)
-  return _rematerialised(block, static)(parent.variables['params'][block.name],
-                                        _dropout_key(parent), arrays, *inputs)
+  body = (_rematerialised if rematerialise else _pure)(block, static)
+  return body(parent.variables['params'][block.name], _dropout_key(parent), arrays, *inputs)
 
 
 def _alone(x: jnp.ndarray) -> tuple[jnp.ndarray]:
@@ -89,36 +89,37 @@ def call_sequence(blocks: Sequence[nn.Module], x: jnp.ndarray, *, rematerialise:
                   loop: bool = True,
                   feed: Callable[[jnp.ndarray], tuple[jnp.ndarray, ...]] = _alone,
                   **constants: Any) -> jnp.ndarray:
-  """``x`` through ``blocks`` in order, block i taking ``feed(x)`` (default ``(x,)``), each as
-  :func:`call`.
+  """``x`` through ``blocks`` in order, block i taking ``feed(x)`` (default ``(x,)``).
 
-  With ``rematerialise``, each run of consecutive blocks with the same definition (a DoMoRA
-  rank shared by neighbours) is one ``lax.scan`` over their parameters, stacked as the step
-  runs: the program holds one copy of the block for the run, not one per block, which the
-  compile and the persistent cache's load grow with (docs/training.md, "Blocks as loops"). The
-  values, the dropout keys and so the masks are those of :func:`call` block by block.
-  ``loop=False`` unrolls each scan: the same computation as one program per block, whose XLA
-  cost analysis counts every block (it counts a loop's body once).
+  Each run of consecutive blocks with the same definition (a DoMoRA rank shared by neighbours)
+  is one ``lax.scan`` over their parameters, stacked as the step runs: the program holds one
+  copy of the block for the run, not one per block, which the compile and the persistent
+  cache's load grow with (docs/training.md, "Blocks as loops"). A block alone goes through
+  :func:`call`; a loop's body is :func:`call`'s, with the same dropout key per block, so the
+  values and masks depend on neither ``rematerialise`` nor ``loop``. A plain loop's body keeps
+  only its matmul outputs for the backward (:func:`_saving_dots`). ``loop=False`` unrolls
+  each scan: the same computation as one program per block, whose XLA cost analysis counts
+  every block (it counts a loop's body once).
   """
   if not blocks:
     return x
   parent = blocks[0].parent
-  if not rematerialise or parent.is_initializing():
+  if parent.is_initializing():
     for block in blocks:
-      x = call(block, *feed(x), rematerialise=rematerialise, **constants)
+      x = block(*feed(x), **constants)
     return x
   arrays, static = _split_constants(constants)
   for run in _runs_of_equal_blocks(blocks):
     if len(run) == 1:
-      x = call(run[0], *feed(x), **constants)
+      x = call(run[0], *feed(x), rematerialise=rematerialise, **constants)
       continue
-    rematerialised = _rematerialised(run[0], static)
+    body = _rematerialised(run[0], static) if rematerialise else _saving_dots(run[0], static)
     params = [parent.variables['params'][block.name] for block in run]
     keys = [_dropout_key(parent) for _ in run]
 
     def step(x: jnp.ndarray, per_block: tuple[Any, Any]) -> tuple[jnp.ndarray, None]:
       block_params, key = per_block
-      return rematerialised(block_params, key, arrays, *feed(x)), None
+      return body(block_params, key, arrays, *feed(x)), None
 
     stacked = jax.tree.map(lambda *leaves: jnp.stack(leaves), *params)
     x, _ = jax.lax.scan(step, x, (stacked, None if keys[0] is None else jnp.stack(keys)),
@@ -151,18 +152,36 @@ def _dropout_key(parent: nn.Module) -> jax.Array | None:
   return parent.make_rng(DROPOUT) if parent.has_rng(DROPOUT) else None
 
 
-def _rematerialised(block: nn.Module, static: dict[str, Any]) -> Callable[..., jnp.ndarray]:
-  """``block`` as ``f(params, rng, arrays, *inputs)`` whose backward recomputes it (module
-  docstring)."""
-  # Plain JAX below: flax's lifted custom_vjp would close over the caller's key, and a closure
-  # over array constants (RoPE tables) would leak them as tracers of the enclosing jit; both
-  # are passed in as arguments without a cotangent.
+def _pure(block: nn.Module, static: dict[str, Any]) -> Callable[..., jnp.ndarray]:
+  """``block`` as the pure function ``f(params, rng, arrays, *inputs)``."""
   module = block.clone(parent=None)
 
   def pure(params: Any, rng: jax.Array | None, arrays: dict[str, Any],
            *args: jnp.ndarray) -> jnp.ndarray:
     rngs = {} if rng is None else {DROPOUT: rng}
     return module.apply({'params': params}, *args, rngs=rngs, **arrays, **static)
+
+  return pure
+
+
+def _saving_dots(block: nn.Module, static: dict[str, Any]) -> Callable[..., jnp.ndarray]:
+  """:func:`_pure` ``block`` that keeps only its matmul outputs for the backward pass.
+
+  A loop's residuals are its outputs, one stacked array per value, so XLA cannot fuse the
+  elementwise ones into the backward as it does in an unrolled program: a plain loop keeps
+  every intermediate and needs more memory than the blocks one by one. Keeping the dot outputs
+  alone and recomputing the elementwise rest is what those fusions do (docs/training.md,
+  "Blocks as loops")."""
+  return jax.checkpoint(_pure(block, static), policy=jax.checkpoint_policies.dots_saveable,
+                        prevent_cse=False)
+
+
+def _rematerialised(block: nn.Module, static: dict[str, Any]) -> Callable[..., jnp.ndarray]:
+  """:func:`_pure` ``block`` whose backward recomputes it (module docstring)."""
+  # Plain JAX below: flax's lifted custom_vjp would close over the caller's key, and a closure
+  # over array constants (RoPE tables) would leak them as tracers of the enclosing jit; both
+  # are passed in as arguments without a cotangent.
+  pure = _pure(block, static)
 
   perturbed: dict[str, list[bool]] = {}  # which params and inputs carry a gradient, set by forward
 

@@ -85,11 +85,15 @@ def _alone(x: jnp.ndarray) -> tuple[jnp.ndarray]:
   return (x,)
 
 
-def call_sequence(blocks: Sequence[nn.Module], x: jnp.ndarray, *, rematerialise: bool = True,
-                  loop: bool = True,
+def call_sequence(blocks: Sequence[nn.Module], x: jnp.ndarray, *, train: bool,
+                  rematerialise: bool = True, loop: bool = True,
                   feed: Callable[[jnp.ndarray], tuple[jnp.ndarray, ...]] = _alone,
                   **constants: Any) -> jnp.ndarray:
-  """``x`` through ``blocks`` in order, block i taking ``feed(x)`` (default ``(x,)``).
+  """``x`` through ``blocks`` in order, block i taking ``feed(x)`` (default ``(x,)``) and
+  ``train``.
+
+  With ``train=False`` (inference, validation) the blocks run one by one: the unrolled program
+  ran Depth Anything V2 Small 3-6 % faster than the looped one at 1x256x320 on CPU.
 
   Each run of consecutive blocks with the same definition (a DoMoRA rank shared by neighbours)
   is one ``lax.scan`` over their parameters, stacked as the step runs: the program holds one
@@ -104,14 +108,14 @@ def call_sequence(blocks: Sequence[nn.Module], x: jnp.ndarray, *, rematerialise:
   if not blocks:
     return x
   parent = blocks[0].parent
-  if parent.is_initializing():
+  if parent.is_initializing() or not train:
     for block in blocks:
-      x = block(*feed(x), **constants)
+      x = call(block, *feed(x), rematerialise=rematerialise, train=train, **constants)
     return x
-  arrays, static = _split_constants(constants)
+  arrays, static = _split_constants({'train': train, **constants})
   for run in _runs_of_equal_blocks(blocks):
     if len(run) == 1:
-      x = call(run[0], *feed(x), rematerialise=rematerialise, **constants)
+      x = call(run[0], *feed(x), rematerialise=rematerialise, train=train, **constants)
       continue
     body = _rematerialised(run[0], static) if rematerialise else _saving_dots(run[0], static)
     params = [parent.variables['params'][block.name] for block in run]

@@ -92,10 +92,7 @@ def call_sequence(blocks: Sequence[nn.Module], x: jnp.ndarray, *, train: bool,
   """``x`` through ``blocks`` in order, block i taking ``feed(x)`` (default ``(x,)``) and
   ``train``.
 
-  With ``train=False`` (inference, validation) the blocks run one by one: the unrolled program
-  ran Depth Anything V2 Small 3-6 % faster than the looped one at 1x256x320 on CPU.
-
-  Each run of consecutive blocks with the same definition (a DoMoRA rank shared by neighbours)
+  In training, each run of consecutive blocks with the same definition (a DoMoRA rank shared by neighbours)
   is one ``lax.scan`` over their parameters, stacked as the step runs: the program holds one
   copy of the block for the run, not one per block, which the compile and the persistent
   cache's load grow with (docs/training.md, "Blocks as loops"). A block alone goes through
@@ -104,6 +101,9 @@ def call_sequence(blocks: Sequence[nn.Module], x: jnp.ndarray, *, train: bool,
   only its matmul outputs for the backward (:func:`_saving_dots`). ``loop=False`` unrolls
   each scan: the same computation as one program per block, whose XLA cost analysis counts
   every block (it counts a loop's body once).
+
+  With ``train=False`` (inference, validation) the blocks run one by one: the unrolled program
+  ran Depth Anything V2 Small 3-6 % faster than the looped one at 1x256x320 on CPU.
   """
   if not blocks:
     return x

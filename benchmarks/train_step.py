@@ -12,7 +12,9 @@ XLA's buffer assignment (arguments, outputs, temporaries), the FLOPs of one step
 cost analysis (of the step with its block loops unrolled, compiled for that:
 the analysis counts a loop's body once) and the achieved FLOP/s against a float32 matmul peak
 measured in the same run,
-and the malloc in use (``LD_PRELOAD=libtcmalloc_minimal.so.4`` preloads a caching one:
+the hours of the config's whole run at that step time (``optim.epochs`` epochs over the
+shipped SCARED training split, the per-epoch validation not counted: the paper took 20 hours on
+an A100), and the malloc in use (``LD_PRELOAD=libtcmalloc_minimal.so.4`` preloads a caching one:
 docs/training.md, "The malloc on CPU"). Slow on CPU: use
 ``--steps 0`` (time the first step itself) or ``--compile-only`` (compile, FLOPs and buffer
 sizes where the step would not fit in memory). ``--lower-only`` traces the step on abstract
@@ -50,6 +52,7 @@ import numpy as np  # pylint: disable=wrong-import-position
 
 from configs import scared  # pylint: disable=wrong-import-position
 from endofast3r_jax import objective  # pylint: disable=wrong-import-position
+from endofast3r_jax.data import pipeline  # pylint: disable=wrong-import-position
 from endofast3r_jax.models import endofast3r  # pylint: disable=wrong-import-position
 from endofast3r_jax.training import loop  # pylint: disable=wrong-import-position
 from endofast3r_jax.training import optim  # pylint: disable=wrong-import-position
@@ -127,7 +130,8 @@ def benchmark_task(config: ml_collections.ConfigDict) -> loop.Task:
       load_pretrained=lambda v: v,
       flow_loss=lambda *a: objective.flow_phase_loss(*a, model=model, options=options),
       main_loss=lambda *a: objective.main_phase_loss(*a, model=model, options=options),
-      predict_depth=None, train_batches=None, eval_batches=None, steps_per_epoch=1279,
+      predict_depth=None, train_batches=None, eval_batches=None,
+      steps_per_epoch=pipeline.steps_per_epoch(config),
       patterns=optim.phase_patterns(config))
 
 
@@ -158,6 +162,12 @@ def flops_per_step(config: ml_collections.ConfigDict, compiled, mesh: step_lib.D
   unrolled.precision.loop_blocks = False
   step_fn, _ = jit_train_step(unrolled, mesh, abstract_vars, rng)
   return xla_flops(step_fn.lower(state, batch).compile())
+
+
+def full_run_hours(step_s: float, config: ml_collections.ConfigDict) -> float:
+  """Hours of ``config``'s whole run, ``optim.epochs`` epochs of its steps per epoch, at
+  ``step_s`` seconds per step (the validation after each epoch not counted)."""
+  return step_s * config.optim.epochs * pipeline.steps_per_epoch(config) / 3600
 
 
 def main() -> None:
@@ -235,10 +245,12 @@ def main() -> None:
                             if 'peak_bytes_in_use' in mem else None),
         'host_peak_rss_gib': round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, 2),
         'achieved_flops_per_s': flops / step_s,
+        'steps_per_epoch': pipeline.steps_per_epoch(config), 'epochs': config.optim.epochs,
+        'full_run_hours': round(full_run_hours(step_s, config), 2),
         'matmul_peak_flops_per_s': peak, 'fraction_of_matmul_peak': flops / step_s / peak,
         'main_loss': float(metrics['main/loss']), 'flow_loss': float(metrics['flow/loss']),
     })
-  print(json.dumps(result, indent=1))
+  print('result:', json.dumps(result))
 
 
 if __name__ == '__main__':

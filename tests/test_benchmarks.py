@@ -37,6 +37,21 @@ def test_torch_and_jax_main_phase_steps_agree(quick_settings):
       result['torch_step_s'] / result['jax_step_s'], rel=0.01, abs=1e-3)
 
 
+
+def test_full_run_hours_are_the_configs_epochs_over_the_shipped_training_split(quick_settings):
+  from benchmarks import train_step  # pylint: disable=g-import-not-at-top
+  split = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                       'endofast3r_jax', 'data', 'splits', 'endovis', 'train_files.txt')
+  with open(split) as f:
+    samples = sum(1 for line in f if line.strip())
+  config = train_step.paper_config(4)
+  steps = config.optim.epochs * (samples // 4)
+  assert (config.optim.epochs, steps) == (10, 10 * 3837)  # the paper: 10 epochs at batch 4
+  # At the step time of the paper's 20 hours on an A100, the whole run takes those 20 hours.
+  assert train_step.full_run_hours(20 * 3600 / steps, config) == pytest.approx(20)
+  assert train_step.full_run_hours(1.0, train_step.paper_config(8)) == pytest.approx(
+      10 * (samples // 8) / 3600)
+
 _LIBRARY_PROBE = r'''
 import sys, jax, jax.numpy as jnp, numpy as np
 rng = np.random.default_rng(0)

@@ -3,7 +3,7 @@
 #
 #     bash benchmarks/gpu_train_step.sh [OUT_DIR] [SECONDS_PER_RUN]
 #
-# One `benchmarks/train_step.py --steps 3` run per option set, fastest to compile first, each
+# One `benchmarks/train_step.py --steps 3` run per option set, the plain step first, each
 # stopped after SECONDS_PER_RUN (default 240), so that a short loan of a machine still brings
 # back the first ones. Each run's output goes to OUT_DIR/train_step_<options>.log and its
 # result line (step time, peak memory, FLOP/s, full-run hours) to OUT_DIR/results.jsonl. All

@@ -37,7 +37,6 @@ def test_torch_and_jax_main_phase_steps_agree(quick_settings):
       result['torch_step_s'] / result['jax_step_s'], rel=0.01, abs=1e-3)
 
 
-
 def test_full_run_hours_are_the_configs_epochs_over_the_shipped_training_split(quick_settings):
   from benchmarks import train_step  # pylint: disable=g-import-not-at-top
   split = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
@@ -51,6 +50,7 @@ def test_full_run_hours_are_the_configs_epochs_over_the_shipped_training_split(q
   assert train_step.full_run_hours(20 * 3600 / steps, config) == pytest.approx(20)
   assert train_step.full_run_hours(1.0, train_step.paper_config(8)) == pytest.approx(
       10 * (samples // 8) / 3600)
+
 
 _LIBRARY_PROBE = r'''
 import sys, jax, jax.numpy as jnp, numpy as np

@@ -245,7 +245,7 @@ def main() -> None:
                             if 'peak_bytes_in_use' in mem else None),
         'host_peak_rss_gib': round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, 2),
         'achieved_flops_per_s': flops / step_s,
-        'steps_per_epoch': pipeline.steps_per_epoch(config), 'epochs': config.optim.epochs,
+        'steps_per_epoch': task.steps_per_epoch, 'epochs': config.optim.epochs,
         'full_run_hours': round(full_run_hours(step_s, config), 2),
         'matmul_peak_flops_per_s': peak, 'fraction_of_matmul_peak': flops / step_s / peak,
         'main_loss': float(metrics['main/loss']), 'flow_loss': float(metrics['flow/loss']),

@@ -202,6 +202,12 @@ def _stack_loss(loop: bool | None, dropout: float = 0.5, rematerialise: bool = T
       {'params': _frozen_but_adapters(p)}, x, True, rngs={'dropout': key}))
 
 
+def _compiled_stack_grad(params, x, loop: bool | None, rematerialise: bool):
+  """The compiled parameter gradient of the stack's loss without dropout."""
+  grad = jax.jit(jax.grad(_stack_loss(loop, 0.0, rematerialise)))
+  return grad.lower(params, x, jax.random.PRNGKey(7)).compile()
+
+
 @pytest.mark.parametrize('rematerialise', (True, False))
 def test_runs_of_equal_blocks_as_loops_equal_the_blocks_one_by_one(rematerialise):
   """Same parameter tree, values and gradients (adapters and input) as the rematerialised
@@ -240,11 +246,8 @@ def test_a_loop_holds_one_copy_of_its_blocks(rematerialise):
   x = _tokens()
   params = _Stack(None, 0.0).init(jax.random.PRNGKey(1), x, True)['params']
 
-  def compiled(loop: bool | None):
-    grad = jax.jit(jax.grad(_stack_loss(loop, 0.0, rematerialise)))
-    return grad.lower(params, x, jax.random.PRNGKey(7)).compile()
-
-  looped, unrolled, one_by_one = compiled(True), compiled(False), compiled(None)
+  looped, unrolled, one_by_one = (_compiled_stack_grad(params, x, loop, rematerialise)
+                                  for loop in (True, False, None))
   count = lambda c, op: sum(f' {op}(' in line for line in c.as_text().splitlines())
   assert count(looped, 'while') == 2 * 2  # runs of 3 and 2 blocks, forward and backward
   assert count(unrolled, 'while') == count(one_by_one, 'while') == 0
@@ -264,7 +267,7 @@ def test_a_plain_loop_keeps_only_its_matmul_outputs():
   params = _Stack(None, 0.0).init(jax.random.PRNGKey(1), x, True)['params']
 
   def temporaries(loop: bool | None) -> int:
-    grad = jax.jit(jax.grad(_stack_loss(loop, 0.0, rematerialise=False)))
-    return grad.lower(params, x, jax.random.PRNGKey(7)).compile().memory_analysis().temp_size_in_bytes
+    compiled = _compiled_stack_grad(params, x, loop, rematerialise=False)
+    return compiled.memory_analysis().temp_size_in_bytes
 
   assert temporaries(True) < temporaries(None)

@@ -92,15 +92,15 @@ def call_sequence(blocks: Sequence[nn.Module], x: jnp.ndarray, *, train: bool,
   """``x`` through ``blocks`` in order, block i taking ``feed(x)`` (default ``(x,)``) and
   ``train``.
 
-  In training, each run of consecutive blocks with the same definition (a DoMoRA rank shared by neighbours)
-  is one ``lax.scan`` over their parameters, stacked as the step runs: the program holds one
-  copy of the block for the run, not one per block, which the compile and the persistent
-  cache's load grow with (docs/training.md, "Blocks as loops"). A block alone goes through
-  :func:`call`; a loop's body is :func:`call`'s, with the same dropout key per block, so the
-  values and masks depend on neither ``rematerialise`` nor ``loop``. A plain loop's body keeps
-  only its matmul outputs for the backward (:func:`_saving_dots`). ``loop=False`` unrolls
-  each scan: the same computation as one program per block, whose XLA cost analysis counts
-  every block (it counts a loop's body once).
+  In training, each run of consecutive blocks with the same definition (a DoMoRA rank shared
+  by neighbours) is one ``lax.scan`` over their parameters, stacked as the step runs: the
+  program holds one copy of the block for the run, not one per block, which the compile and
+  the persistent cache's load grow with (docs/training.md, "Blocks as loops"). A block alone
+  goes through :func:`call`; a loop's body is :func:`call`'s, with the same dropout key per
+  block, so the values and masks depend on neither ``rematerialise`` nor ``loop``. A plain
+  loop's body keeps only its matmul outputs for the backward (:func:`_saving_dots`).
+  ``loop=False`` unrolls each scan: the same computation as one program per block, whose XLA
+  cost analysis counts every block (it counts a loop's body once).
 
   With ``train=False`` (inference, validation) the blocks run one by one: the unrolled program
   ran Depth Anything V2 Small 3-6 % faster than the looped one at 1x256x320 on CPU.
@@ -175,7 +175,7 @@ def _saving_dots(block: nn.Module, static: dict[str, Any]) -> Callable[..., jnp.
   elementwise ones into the backward as it does in an unrolled program: a plain loop keeps
   every intermediate and needs more memory than the blocks one by one. Keeping the dot outputs
   alone and recomputing the elementwise rest is what those fusions do (docs/training.md,
-  "Blocks as loops")."""
+  "Plain blocks as loops")."""
   return jax.checkpoint(_pure(block, static), policy=jax.checkpoint_policies.dots_saveable,
                         prevent_cse=False)
 
